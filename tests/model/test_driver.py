@@ -14,6 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from vtms_ecu.vehicle import reference_vehicle_path
 from vtms_ecu.cycles import load_cycle
 from vtms_ecu.errors import ConfigError, DataError
 from vtms_ecu.model.driver import DrivelineParams, DriveTrace, drive
@@ -28,7 +29,7 @@ KMH = 1.0 / 3.6
 
 
 def reference_table() -> dict[str, Any]:
-    text = (resources.files("vtms_ecu") / "vehicles" / "_driveline_reference.toml").read_text()
+    text = reference_vehicle_path().read_text()
     table: dict[str, Any] = tomllib.loads(text)["driveline"]
     return table
 

@@ -1,0 +1,393 @@
+"""The thermal network and its integrator.
+
+For one step the network is linear in the node temperatures: the flows, heat-transfer
+coefficients, thermostat opening and heat inputs are evaluated from the inputs and the state
+at the start of the step, then
+
+    C dT/dt = -L T + b
+
+is advanced over dt. Node i holds capacity C_i; L collects conduction and convection
+(symmetric, zero column sums), advection between coolant volumes (mass-conserving, zero
+column sums) and the conductances to the boundaries (ambient air, radiator air and the
+combustion gas), and b the boundary temperatures times their conductances plus friction heat.
+
+The integrator is the trapezoidal rule on 2**s sub-steps, composed by repeated squaring of the
+one-sub-step propagator (the Pade(1,1) scaling-and-squaring approximation of the matrix
+exponential, with the affine term folded into one extra row). s is chosen so that every
+sub-step satisfies h * L_ii / C_i <= 1: the propagator is then non-negative with row sums at
+most one, so temperatures neither oscillate nor overshoot at any dt, and the error is second
+order in h. The heat crossing each boundary is integrated with the same rule, so stored
+energy equals heat in minus heat out to round-off.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_right
+from dataclasses import dataclass
+
+import numpy as np
+
+from vtms_ecu.model.linalg import FloatArray, solve, solve1
+from vtms_ecu.model.params import (
+    BLOCK_JACKET,
+    BLOCK_LINER,
+    BYPASS,
+    ENGINE_OUTLET,
+    HEAD_JACKET,
+    HEATER,
+    N_NODES,
+    OIL,
+    RADIATOR,
+    ThermalParams,
+    _vogel,
+    interp1,
+)
+
+_N = N_NODES
+_ONE = N_NODES  # index of the constant row of the augmented state [T; 1]
+
+
+@dataclass(frozen=True, slots=True)
+class Inputs:
+    """Boundary signals for one step, SI units."""
+
+    engine_speed_rad_s: float
+    bmep_Pa: float
+    vehicle_speed_m_s: float
+    temp_ambient_K: float
+    engine_running: bool
+    coolant_pump_duty: float | None = None  # electric pump 0..1; None: not commanded
+    fan_duty: float | None = None  # 0..1; None: the thermostatic fan switch decides
+
+
+@dataclass(frozen=True, slots=True)
+class State:
+    """Everything the network needs to continue: node temperatures and the thermostat.
+
+    `x` is the augmented vector [T_0 .. T_11, 1] the integrator works on; use `temps_K`.
+    """
+
+    x: FloatArray
+    pellet_K: float
+    opening: float
+    fan_on: bool = False
+
+    @property
+    def temps_K(self) -> FloatArray:
+        return self.x[:_N]
+
+    @classmethod
+    def from_temps(cls, temps_K: FloatArray, pellet_K: float, opening: float, fan_on: bool = False) -> State:
+        temps = np.asarray(temps_K, dtype=np.float64)
+        if temps.shape != (_N,):
+            raise ValueError(f"expected {_N} node temperatures, got shape {temps.shape}")
+        return cls(np.append(temps, 1.0), float(pellet_K), float(opening), bool(fan_on))
+
+    @classmethod
+    def uniform(cls, temp_K: float) -> State:
+        """A soaked engine: every node at one temperature, thermostat closed."""
+        return cls.from_temps(np.full(_N, float(temp_K)), temp_K, 0.0, False)
+
+
+@dataclass(frozen=True, slots=True)
+class StepInfo:
+    """What happened during one step; heat flows are step averages [W], energies [J]."""
+
+    mdot_coolant_kg_s: float
+    mdot_radiator_kg_s: float
+    mdot_bypass_kg_s: float
+    mdot_heater_kg_s: float
+    mdot_oil_kg_s: float
+    mdot_air_kg_s: float
+    fan_duty: float
+    fuel_power_W: float
+    wall_heat_W: float
+    friction_heat_W: float
+    radiator_heat_W: float
+    ambient_heat_W: float
+    heat_in_J: float
+    rejected_J: float
+    stored_J: float
+    substeps: int
+
+
+class Model:
+    """The network of one vehicle, precompiled from its parameters. Stateless: step is pure."""
+
+    def __init__(self, params: ThermalParams) -> None:
+        self.params = params
+        p = params
+        n1 = _N + 1
+        c = np.array(p.capacity_J_per_K, dtype=np.float64)
+        amb = np.array(p.ambient_W_per_K, dtype=np.float64)
+        diag = np.arange(_N)
+
+        def blank() -> FloatArray:
+            return np.zeros((n1, n1))
+
+        base = blank()
+        for a, b, g in p.conduction:
+            _laplace(base, a, b, g)
+        base[diag, diag] += amb
+        amb_col = blank()
+        amb_col[diag, _ONE] = -amb  # times T_ambient: the source part of the losses
+        patterns = [base, amb_col]
+        for link in p.convection:
+            m = blank()
+            _laplace(m, link.node_a, link.node_b, 1.0)
+            patterns.append(m)
+        # Advection paths, each scaled by its capacity rate mdot * cp.
+        for edges in (
+            ((BLOCK_JACKET, HEAD_JACKET), (HEAD_JACKET, ENGINE_OUTLET)),  # the whole pump flow
+            ((ENGINE_OUTLET, RADIATOR), (RADIATOR, BLOCK_JACKET)),
+            ((ENGINE_OUTLET, BYPASS), (BYPASS, BLOCK_JACKET)),
+            ((ENGINE_OUTLET, HEATER), (HEATER, BLOCK_JACKET)),
+        ):
+            m = blank()
+            for up, down in edges:
+                m[down, down] += 1.0
+                m[down, up] -= 1.0
+            patterns.append(m)
+        rad_diag, rad_src = blank(), blank()
+        rad_diag[RADIATOR, RADIATOR] = 1.0
+        rad_src[RADIATOR, _ONE] = -1.0
+        patterns += [rad_diag, rad_src]
+        # Heat sources (weights in W): wall heat per split node, then friction.
+        self._gas_nodes = tuple(node for node, _ in p.heat_input.split)
+        self._gas_shares = tuple(share for _, share in p.heat_input.split)
+        for node in self._gas_nodes:
+            m = blank()
+            m[node, _ONE] = -1.0
+            patterns.append(m)
+        fric = blank()
+        fric[OIL, _ONE] = -p.friction.oil_share
+        fric[BLOCK_LINER, _ONE] = -(1.0 - p.friction.oil_share)
+        patterns.append(fric)
+        eye = blank()
+        eye[np.arange(n1), np.arange(n1)] = 1.0
+        patterns.append(eye)  # weight 2/h: the integrator's identity term
+        # Row-scale by 1/C: the patterns then build A = C^-1 L (the constant row stays zero).
+        stack = np.array(patterns)
+        inv_c_aug = 1.0 / np.append(c, 1.0)
+        stack[:-1] *= inv_c_aug[None, :, None]
+        self._patterns = stack.reshape(len(patterns), n1 * n1)
+        # Upper bound of max_i A_ii as a dot product with the weights (cheap and safe).
+        self._rate_coeffs = tuple(float(r) for r in np.abs(stack[:-1, diag, diag]).max(axis=1))
+        # With y2 = ((2/h) I + A)^-1 x0 the trapezoidal step is x1 = (4/h) y2 - x0 and the
+        # integral of [T; 1] over it is 2 y2; these rows give the boundary heats from y2.
+        energy = np.zeros((3, n1))
+        energy[0, :_N] = amb
+        energy[1, RADIATOR] = 1.0
+        energy[2, :_N] = c
+        self._energy = energy
+        self._c = c
+        self._amb_total = float(amb.sum())
+        self._links = tuple(
+            (lk.floor_W_per_K, lk.ref_W_per_K / lk.mdot_ref_kg_s**lk.exponent, lk.exponent, lk.flow == "coolant")
+            for lk in p.convection
+        )
+        vb, va, vc = _vogel(p.oil)
+        self._vogel = (vb, va, vc)
+        self._nu_ref = math.exp(va + vb / (p.friction.reference_oil_K - vc))
+        hi = p.heat_input
+        self._wall_map = tuple(
+            tuple(f * w for f, w in zip(fr, wr, strict=True))
+            for fr, wr in zip(hi.fuel_power_W, hi.wall_heat_fraction, strict=True)
+        )
+
+    @property
+    def total_capacity_J_per_K(self) -> float:
+        return float(self._c.sum())
+
+    def stored_energy_J(self, state: State, reference_K: float) -> float:
+        """Heat stored in the network above a reference temperature."""
+        return float(self._c @ (state.temps_K - reference_K))
+
+    def step(self, state: State, inputs: Inputs, dt_s: float) -> tuple[State, StepInfo]:
+        """Advance the network by dt_s with the inputs held over the step."""
+        p = self.params
+        x0 = state.x
+        temps = x0.tolist()
+        t_out = temps[ENGINE_OUTLET]
+        t_amb = inputs.temp_ambient_K
+        speed = inputs.engine_speed_rad_s
+        running = inputs.engine_running and speed > 0.0
+
+        # Coolant pump and the thermostat's split of its flow.
+        pump = p.pump
+        if pump.kind == "electric":
+            duty = inputs.coolant_pump_duty
+            vdot = pump.max_flow_m3_s * min(max(duty, 0.0), 1.0) if duty is not None else 0.0
+        else:
+            vdot = min(pump.flow_per_speed_m3_per_rad * speed, pump.max_flow_m3_s) if running else 0.0
+        m_pump = vdot * p.coolant.density_kg_m3
+        th = p.thermostat
+        pellet = t_out + (state.pellet_K - t_out) * math.exp(-dt_s / th.time_constant_s)
+        lower = interp1(pellet, th.heating_temps_K, th.heating_opening)
+        upper = interp1(pellet, th.cooling_temps_K, th.cooling_opening)
+        opening = min(max(state.opening, lower), upper)
+        m_heater = pump.heater_share * m_pump
+        m_main = m_pump - m_heater
+        m_rad = opening * th.radiator_share_full_open * m_main
+        m_byp = m_main - m_rad
+        op = p.oil_pump
+        vdot_oil = min(op.flow_per_speed_m3_per_rad * speed, op.max_flow_m3_s) if running else 0.0
+        m_oil = vdot_oil * p.oil.density_kg_m3
+
+        w = [1.0, t_amb]
+        for floor, coeff, exponent, on_coolant in self._links:
+            mdot = m_pump if on_coolant else m_oil
+            w.append(floor + coeff * mdot**exponent if mdot > 0.0 else floor)
+        cp_c = p.coolant.cp_J_per_kgK
+        w += (m_pump * cp_c, m_rad * cp_c, m_byp * cp_c, m_heater * cp_c)
+
+        # Radiator: air from ram pressure, natural draught and the fan; epsilon-NTU.
+        fan = p.fan
+        fan_on = state.fan_on
+        if inputs.fan_duty is None:
+            fan_on = t_out >= fan.switch_on_K or (fan_on and t_out > fan.switch_off_K)
+            fan_duty = 1.0 if fan_on else 0.0
+        else:
+            fan_duty = min(max(inputs.fan_duty, 0.0), 1.0)
+        rad = p.radiator
+        core_speed = (
+            rad.ram_coefficient * max(inputs.vehicle_speed_m_s, 0.0)
+            + rad.natural_air_speed_m_s
+            + fan_duty * fan.air_speed_m_s
+        )
+        m_air = p.air_density_kg_m3 * rad.face_area_m2 * core_speed
+        g_rad = _radiator_conductance(p, m_rad, m_air)
+        w += (g_rad, g_rad * t_amb)
+
+        # Wall heat from the maps, driven by the gas-wall temperature difference at the start
+        # of the step (explicit: the gas-side conductance is far below the wall's C/dt).
+        hi = p.heat_input
+        fuel = 0.0
+        wall_W = 0.0
+        if running and inputs.bmep_Pa > hi.motoring_bmep_Pa:
+            fuel, wall = _interp2(
+                hi.speed_breakpoints_rad_s, hi.bmep_breakpoints_Pa, hi.fuel_power_W, self._wall_map,
+                speed, inputs.bmep_Pa,
+            )
+            g_gas = hi.scale * wall / (hi.gas_temperature_K - hi.wall_reference_K)
+            t_gas = hi.gas_temperature_K
+            for node, share in zip(self._gas_nodes, self._gas_shares, strict=True):
+                q = g_gas * share * (t_gas - temps[node])
+                w.append(q)
+                wall_W += q
+        else:
+            w += (0.0,) * len(self._gas_nodes)
+        friction = self._friction(speed, temps[OIL]) if running else 0.0
+        w.append(friction)
+
+        # Sub-steps so that h * A_ii <= 1, then Pade(1,1) scaling and squaring.
+        rate = sum([wk * rk for wk, rk in zip(w, self._rate_coeffs, strict=False)])
+        squarings = 0 if rate * dt_s <= 1.0 else math.ceil(math.log2(rate * dt_s))
+        h = dt_s / (1 << squarings)
+        w.append(2.0 / h)
+        n1 = _N + 1
+        mat = (np.array(w) @ self._patterns).reshape(n1, n1)  # (2/h) I + A
+        if squarings == 0:
+            y2 = solve1(mat, x0)
+            x1 = (4.0 / h) * y2 - x0
+            amb_y, rad_y, c_y = (self._energy @ y2).tolist()
+            energy_0 = float(self._c @ x0[:_N])
+            stored_J = (4.0 / h) * c_y - 2.0 * energy_0
+            amb_int, rad_int = 2.0 * amb_y, 2.0 * rad_y
+        else:
+            prop = (4.0 / h) * solve(mat, np.eye(n1)) - np.eye(n1)
+            sums = np.eye(n1)
+            for _ in range(squarings):
+                sums = sums + prop @ sums
+                prop = prop @ prop
+            x1 = prop @ x0
+            integral = h * (sums @ x0) + (0.5 * h) * (x1 - x0)
+            amb_y, rad_y, _ = (self._energy @ integral).tolist()
+            stored_J = float(self._c @ (x1[:_N] - x0[:_N]))
+            amb_int, rad_int = amb_y, rad_y
+
+        radiator_J = g_rad * (rad_int - t_amb * dt_s)
+        ambient_J = amb_int - self._amb_total * t_amb * dt_s
+        heat_in_J = (wall_W + friction) * dt_s
+        info = StepInfo(
+            m_pump, m_rad, m_byp, m_heater, m_oil, m_air, fan_duty, fuel, wall_W, friction,
+            radiator_J / dt_s, ambient_J / dt_s, heat_in_J, radiator_J + ambient_J, stored_J,
+            1 << squarings,
+        )
+        return State(x1, pellet, opening, fan_on), info
+
+    def _friction(self, speed_rad_s: float, temp_oil_K: float) -> float:
+        f = self.params.friction
+        n_krpm = speed_rad_s * (60.0 / (2000.0 * math.pi))
+        a, b, c = f.fmep_coefficients_Pa
+        fmep_warm = a + b * n_krpm + c * n_krpm * n_krpm
+        vb, va, vc = self._vogel
+        ratio = math.exp(va + vb / max(temp_oil_K - vc, 1.0)) / self._nu_ref
+        factor = ratio**f.viscosity_exponent
+        if factor > f.max_cold_factor:
+            factor = f.max_cold_factor
+        fmep = max(fmep_warm, 0.0) * factor * f.scale
+        return fmep * self.params.displacement_m3 * speed_rad_s / (4.0 * math.pi)
+
+    def friction_power_W(self, speed_rad_s: float, temp_oil_K: float) -> float:
+        """Friction heat: FMEP(speed) at warm oil, raised by the oil's viscosity when cold."""
+        return self._friction(speed_rad_s, temp_oil_K)
+
+
+def _laplace(m: FloatArray, a: int, b: int, g: float) -> None:
+    m[a, a] += g
+    m[b, b] += g
+    m[a, b] -= g
+    m[b, a] -= g
+
+
+def _radiator_conductance(p: ThermalParams, m_coolant: float, m_air: float) -> float:
+    """Conductance from the radiator node to the air that reproduces epsilon-NTU.
+
+    The node is a mixing cell at the radiator's outlet temperature. With inflow capacity rate
+    C_c and epsilon-NTU duty Q = eps * C_min * (T_in - T_air), the steady state of the cell
+    gives G = eps * C_min * C_c / (C_c - eps * C_min). Cross-flow, both fluids unmixed.
+    """
+    rad = p.radiator
+    c_cool = m_coolant * p.coolant.cp_J_per_kgK
+    c_air = m_air * p.air_cp_J_per_kgK
+    if c_cool <= 1e-9 or c_air <= 1e-9:
+        return 0.0
+    ua_air = rad.ua_air_ref_W_per_K * (m_air / rad.mdot_air_ref_kg_s) ** rad.air_exponent
+    ua_cool = rad.ua_coolant_ref_W_per_K * (m_coolant / rad.mdot_coolant_ref_kg_s) ** rad.coolant_exponent
+    ua = 1.0 / (1.0 / ua_air + 1.0 / ua_cool)
+    c_min, c_max = (c_cool, c_air) if c_cool < c_air else (c_air, c_cool)
+    ntu = ua / c_min
+    cr = c_min / c_max
+    eps = 1.0 - math.exp((ntu**0.22 / cr) * (math.exp(-cr * ntu**0.78) - 1.0))
+    eps = min(eps, 0.999)
+    denominator = c_cool - eps * c_min
+    return eps * c_min * c_cool / max(denominator, 1e-3 * c_cool)
+
+
+def _interp2(
+    xs: tuple[float, ...],
+    ys: tuple[float, ...],
+    t1: tuple[tuple[float, ...], ...],
+    t2: tuple[tuple[float, ...], ...],
+    x: float,
+    y: float,
+) -> tuple[float, float]:
+    """Bilinear interpolation of two [x][y] tables on the same grid, clamped to its edges."""
+    i = _segment(xs, x)
+    j = _segment(ys, y)
+    tx = min(max((x - xs[i]) / (xs[i + 1] - xs[i]), 0.0), 1.0)
+    ty = min(max((y - ys[j]) / (ys[j + 1] - ys[j]), 0.0), 1.0)
+    out = []
+    for table in (t1, t2):
+        r0, r1 = table[i], table[i + 1]
+        low = r0[j] + ty * (r0[j + 1] - r0[j])
+        high = r1[j] + ty * (r1[j + 1] - r1[j])
+        out.append(low + tx * (high - low))
+    return out[0], out[1]
+
+
+def _segment(xs: tuple[float, ...], x: float) -> int:
+    i = bisect_right(xs, x) - 1
+    return 0 if i < 0 else (len(xs) - 2 if i > len(xs) - 2 else i)
