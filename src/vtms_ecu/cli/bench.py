@@ -1,0 +1,34 @@
+"""`vtms-ecu bench [SUITE] [--json]`: measure speed and memory against the targets."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+
+# Suite name -> "module:function"; the function takes quick: bool and returns a Report.
+BENCHMARKS: dict[str, str] = {
+    "model": "vtms_ecu.model_bench:run",
+}
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("bench", help="benchmarks: figures compared with their targets")
+    p.add_argument("suite", nargs="?", default="model", choices=sorted(BENCHMARKS), help="default: model")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--quick", action="store_true", help="shorter runs (a smoke test, not the figures)")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    module, func = BENCHMARKS[args.suite].split(":")
+    report = getattr(importlib.import_module(module), func)(args.quick)
+    if args.json:
+        print(json.dumps(report.as_dict()))
+    else:
+        print(f"benchmark {report.suite}")
+        for key, value in report.figures.items():
+            print(f"  {key:34s} {value:.4g}" if isinstance(value, float) else f"  {key:34s} {value}")
+        for c in report.checks:
+            print(f"  {'PASS' if c.passed else 'FAIL'}  {c.name} = {c.value:.4g} {c.unit} (target {c.op} {c.target:g})")
+    return 0 if report.passed else 1
