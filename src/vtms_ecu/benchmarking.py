@@ -12,8 +12,13 @@ import platform
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-_OPS: dict[str, Callable[[float, float], bool]] = {"<=": operator.le, ">=": operator.ge, "<": operator.lt,
-                                                   ">": operator.gt, "==": operator.eq}
+_OPS: dict[str, Callable[[float, float], bool]] = {
+    "<=": operator.le,
+    ">=": operator.ge,
+    "<": operator.lt,
+    ">": operator.gt,
+    "==": operator.eq,
+}
 
 
 @dataclass(frozen=True)
@@ -48,9 +53,19 @@ class Report:
             "suite": self.suite,
             **self.figures,
             "checks": [
-                {"name": c.name, "value": c.value, "unit": c.unit, "target": f"{c.op} {c.target:g}", "passed": c.passed}
+                {
+                    "name": c.name,
+                    "value": c.value,
+                    "unit": c.unit,
+                    "target": f"{c.op} {c.target:g}",
+                    "passed": c.passed,
+                }
                 for c in self.checks
             ],
             "passed": self.passed,
-            "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "processor": platform.machine()},
+            "machine": {
+                "cpus": os.cpu_count(),
+                "python": platform.python_version(),
+                "processor": platform.machine(),
+            },
         }

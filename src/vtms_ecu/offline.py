@@ -21,7 +21,9 @@ from vtms_ecu.vehicle import Vehicle
 ZERO_DEGC_K = 273.15
 
 
-def cycle_trace(vehicle: Vehicle, cycle: str, ambient_K: float, engine_off: bool | None = None) -> Trace:
+def cycle_trace(
+    vehicle: Vehicle, cycle: str, ambient_K: float, engine_off: bool | None = None
+) -> Trace:
     """Drive `cycle` with the vehicle's driver model; `engine_off` overrides the hybrid flag."""
     time_s, speed = load_cycle(cycle)
     driveline = vehicle.driveline
@@ -51,7 +53,9 @@ def run_cycle(
     return trace, simulate(Model(vehicle.thermal), trace, dt_s or vehicle.dt_s, initial)
 
 
-def write_outputs(out_dir: Path, trace: Trace, result: Result, meta: dict[str, object]) -> dict[str, object]:
+def write_outputs(
+    out_dir: Path, trace: Trace, result: Result, meta: dict[str, object]
+) -> dict[str, object]:
     """timeseries.csv, plot.png and summary.json in out_dir; returns the summary."""
     import pandas as pd
 
@@ -86,16 +90,29 @@ def plot_run(path: Path, trace: Trace, result: Result, title: str) -> None:
     t = result.time_s
     fig, axes = plt.subplots(4, 1, figsize=(11, 12), sharex=True, height_ratios=[3, 3, 1.4, 2])
     ax = axes[0]
-    for name, style in (("valve_bridge", "r-"), ("fire_deck", "m-"), ("head_body", "y-"), ("block_liner", "k-"),
-                        ("crankcase", "k:")):
+    for name, style in (
+        ("valve_bridge", "r-"),
+        ("fire_deck", "m-"),
+        ("head_body", "y-"),
+        ("block_liner", "k-"),
+        ("crankcase", "k:"),
+    ):
         ax.plot(t, result.node(name) - ZERO_DEGC_K, style, lw=1.2, label=name.replace("_", " "))
     ax.set_ylabel("metal [°C]")
     ax.legend(loc="upper left", ncol=3, fontsize=8)
     ax.grid(alpha=0.3)
     ax = axes[1]
-    for name, style in (("head_jacket", "r-"), ("engine_outlet", "b-"), ("block_jacket", "c-"),
-                        ("radiator", "g-"), ("heater", "g:"), ("oil", "k--")):
-        label = "head jacket (stagnant coolant)" if name == "head_jacket" else name.replace("_", " ")
+    for name, style in (
+        ("head_jacket", "r-"),
+        ("engine_outlet", "b-"),
+        ("block_jacket", "c-"),
+        ("radiator", "g-"),
+        ("heater", "g:"),
+        ("oil", "k--"),
+    ):
+        label = (
+            "head jacket (stagnant coolant)" if name == "head_jacket" else name.replace("_", " ")
+        )
         ax.plot(t, result.node(name) - ZERO_DEGC_K, style, lw=1.2, label=label)
     ax.set_ylabel("coolant, oil [°C]")
     ax.legend(loc="upper left", ncol=3, fontsize=8)
@@ -108,9 +125,19 @@ def plot_run(path: Path, trace: Trace, result: Result, title: str) -> None:
     ax.legend(loc="upper left", fontsize=8)
     ax.grid(alpha=0.3)
     ax = axes[3]
-    for name, style in (("wall_heat_W", "r-"), ("friction_heat_W", "m-"), ("radiator_heat_W", "b-"),
-                        ("ambient_heat_W", "k:")):
-        ax.plot(t, result.channels[name] / 1e3, style, lw=0.8, label=name.removesuffix("_W").replace("_", " "))
+    for name, style in (
+        ("wall_heat_W", "r-"),
+        ("friction_heat_W", "m-"),
+        ("radiator_heat_W", "b-"),
+        ("ambient_heat_W", "k:"),
+    ):
+        ax.plot(
+            t,
+            result.channels[name] / 1e3,
+            style,
+            lw=0.8,
+            label=name.removesuffix("_W").replace("_", " "),
+        )
     ax2 = ax.twinx()
     ax2.plot(trace.time_s, trace.vehicle_speed_m_s * 3.6, color="0.6", lw=0.8)
     ax2.set_ylabel("vehicle speed [km/h]", color="0.5")

@@ -74,7 +74,9 @@ def load_vehicle(path: str | Path | None = None) -> Vehicle:
         raise ConfigError(f"vehicle file {p}: {exc}") from exc
 
 
-def vehicle_from_mapping(data: dict[str, object], source: str = "<mapping>", digest: str = "") -> Vehicle:
+def vehicle_from_mapping(
+    data: dict[str, object], source: str = "<mapping>", digest: str = ""
+) -> Vehicle:
     root = Table(data, "")
     schema = root.string("schema")
     if schema != SCHEMA:

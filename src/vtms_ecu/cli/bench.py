@@ -14,9 +14,13 @@ BENCHMARKS: dict[str, str] = {
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("bench", help="benchmarks: figures compared with their targets")
-    p.add_argument("suite", nargs="?", default="model", choices=sorted(BENCHMARKS), help="default: model")
+    p.add_argument(
+        "suite", nargs="?", default="model", choices=sorted(BENCHMARKS), help="default: model"
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--quick", action="store_true", help="shorter runs (a smoke test, not the figures)")
+    p.add_argument(
+        "--quick", action="store_true", help="shorter runs (a smoke test, not the figures)"
+    )
     p.set_defaults(run=run)
 
 
@@ -28,7 +32,12 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(f"benchmark {report.suite}")
         for key, value in report.figures.items():
-            print(f"  {key:34s} {value:.4g}" if isinstance(value, float) else f"  {key:34s} {value}")
+            print(
+                f"  {key:34s} {value:.4g}" if isinstance(value, float) else f"  {key:34s} {value}"
+            )
         for c in report.checks:
-            print(f"  {'PASS' if c.passed else 'FAIL'}  {c.name} = {c.value:.4g} {c.unit} (target {c.op} {c.target:g})")
+            print(
+                f"  {'PASS' if c.passed else 'FAIL'}  {c.name} = {c.value:.4g} {c.unit}"
+                f" (target {c.op} {c.target:g})"
+            )
     return 0 if report.passed else 1

@@ -23,10 +23,12 @@ SUBCOMMANDS: dict[str, str] = {
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="vtms-ecu",
-        description="Virtual ECU temperature sensors: a real-time thermal model of the engine on CAN.",
+        description="Virtual ECU temperature sensors: a real-time engine thermal model on CAN.",
     )
     parser.add_argument("--version", action="version", version=f"vtms-ecu {__version__}")
-    parser.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    parser.add_argument(
+        "--log-level", default="info", choices=("debug", "info", "warning", "error")
+    )
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     chosen = _chosen_command(sys.argv[1:] if _ARGV is None else _ARGV)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from itertools import pairwise
 
 from vtms_ecu.errors import ConfigError
 
@@ -89,7 +90,9 @@ class Table:
             raise ConfigError(f"{self.path(key)}: expected true or false, got {value!r}")
         return value
 
-    def string(self, key: str, choices: Sequence[str] | None = None, *, default: str | None = None) -> str:
+    def string(
+        self, key: str, choices: Sequence[str] | None = None, *, default: str | None = None
+    ) -> str:
         if key not in self._data and default is not None:
             return default
         value = self.raw(key)
@@ -123,13 +126,19 @@ class Table:
         for i, x in enumerate(xs):
             if x < lo or x > hi:
                 raise ConfigError(f"{where}[{i}]: {x!r} outside [{lo}, {hi}]")
-        if increasing and any(b <= a for a, b in zip(xs, xs[1:], strict=False)):
+        if increasing and any(b <= a for a, b in pairwise(xs)):
             raise ConfigError(f"{where}: breakpoints must be strictly increasing")
         return tuple(to_si(x, unit) for x in xs)
 
     def matrix(
-        self, key: str, rows: int, cols: int, lo: float = -math.inf, hi: float = math.inf,
-        *, unit: str | None = None,
+        self,
+        key: str,
+        rows: int,
+        cols: int,
+        lo: float = -math.inf,
+        hi: float = math.inf,
+        *,
+        unit: str | None = None,
     ) -> tuple[tuple[float, ...], ...]:
         value = self.raw(key)
         where = self.path(key)
@@ -151,7 +160,9 @@ class Table:
         """Raise for keys nobody asked for: they are nearly always typos."""
         extra = sorted(set(self._data) - self._used - set(ignore))
         if extra:
-            raise ConfigError(f"{self.path(extra[0])}: unknown key (known: {', '.join(sorted(self._used))})")
+            raise ConfigError(
+                f"{self.path(extra[0])}: unknown key (known: {', '.join(sorted(self._used))})"
+            )
 
 
 def to_si(x: float, unit: str | None) -> float:

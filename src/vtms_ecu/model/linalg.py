@@ -25,7 +25,7 @@ def _public_solve(a: FloatArray, b: FloatArray) -> FloatArray:
 
 def _find_fast_solve(name: str) -> Callable[[FloatArray, FloatArray], FloatArray]:
     try:
-        from numpy.linalg import _umath_linalg  # type: ignore[attr-defined]
+        from numpy.linalg import _umath_linalg
 
         gufunc = getattr(_umath_linalg, name)
         a = np.array([[2.0, 1.0], [1.0, 3.0]])

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from bisect import bisect_right
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -48,8 +48,7 @@ _N = N_NODES
 _ONE = N_NODES  # index of the constant row of the augmented state [T; 1]
 
 
-@dataclass(frozen=True, slots=True)
-class Inputs:
+class Inputs(NamedTuple):
     """Boundary signals for one step, SI units."""
 
     engine_speed_rad_s: float
@@ -61,8 +60,7 @@ class Inputs:
     fan_duty: float | None = None  # 0..1; None: the thermostatic fan switch decides
 
 
-@dataclass(frozen=True, slots=True)
-class State:
+class State(NamedTuple):
     """Everything the network needs to continue: node temperatures and the thermostat.
 
     `x` is the augmented vector [T_0 .. T_11, 1] the integrator works on; use `temps_K`.
@@ -78,7 +76,9 @@ class State:
         return self.x[:_N]
 
     @classmethod
-    def from_temps(cls, temps_K: FloatArray, pellet_K: float, opening: float, fan_on: bool = False) -> State:
+    def from_temps(
+        cls, temps_K: FloatArray, pellet_K: float, opening: float, fan_on: bool = False
+    ) -> State:
         temps = np.asarray(temps_K, dtype=np.float64)
         if temps.shape != (_N,):
             raise ValueError(f"expected {_N} node temperatures, got shape {temps.shape}")
@@ -90,8 +90,7 @@ class State:
         return cls.from_temps(np.full(_N, float(temp_K)), temp_K, 0.0, False)
 
 
-@dataclass(frozen=True, slots=True)
-class StepInfo:
+class StepInfo(NamedTuple):
     """What happened during one step; heat flows are step averages [W], energies [J]."""
 
     mdot_coolant_kg_s: float
@@ -154,9 +153,7 @@ class Model:
         rad_src[RADIATOR, _ONE] = -1.0
         patterns += [rad_diag, rad_src]
         # Heat sources (weights in W): wall heat per split node, then friction.
-        self._gas_nodes = tuple(node for node, _ in p.heat_input.split)
-        self._gas_shares = tuple(share for _, share in p.heat_input.split)
-        for node in self._gas_nodes:
+        for node, _ in p.heat_input.split:
             m = blank()
             m[node, _ONE] = -1.0
             patterns.append(m)
@@ -164,16 +161,15 @@ class Model:
         fric[OIL, _ONE] = -p.friction.oil_share
         fric[BLOCK_LINER, _ONE] = -(1.0 - p.friction.oil_share)
         patterns.append(fric)
-        eye = blank()
-        eye[np.arange(n1), np.arange(n1)] = 1.0
-        patterns.append(eye)  # weight 2/h: the integrator's identity term
+        self._gas_split = tuple(p.heat_input.split)
+        self._no_gas = (0.0,) * len(self._gas_split)
         # Row-scale by 1/C: the patterns then build A = C^-1 L (the constant row stays zero).
         stack = np.array(patterns)
         inv_c_aug = 1.0 / np.append(c, 1.0)
-        stack[:-1] *= inv_c_aug[None, :, None]
+        stack *= inv_c_aug[None, :, None]
         self._patterns = stack.reshape(len(patterns), n1 * n1)
         # Upper bound of max_i A_ii as a dot product with the weights (cheap and safe).
-        self._rate_coeffs = tuple(float(r) for r in np.abs(stack[:-1, diag, diag]).max(axis=1))
+        self._rate_coeffs = tuple(float(r) for r in np.abs(stack[:, diag, diag]).max(axis=1))
         # With y2 = ((2/h) I + A)^-1 x0 the trapezoidal step is x1 = (4/h) y2 - x0 and the
         # integral of [T; 1] over it is 2 y2; these rows give the boundary heats from y2.
         energy = np.zeros((3, n1))
@@ -184,7 +180,12 @@ class Model:
         self._c = c
         self._amb_total = float(amb.sum())
         self._links = tuple(
-            (lk.floor_W_per_K, lk.ref_W_per_K / lk.mdot_ref_kg_s**lk.exponent, lk.exponent, lk.flow == "coolant")
+            (
+                lk.floor_W_per_K,
+                lk.ref_W_per_K / lk.mdot_ref_kg_s**lk.exponent,
+                lk.exponent,
+                lk.flow == "coolant",
+            )
             for lk in p.convection
         )
         vb, va, vc = _vogel(p.oil)
@@ -195,6 +196,39 @@ class Model:
             tuple(f * w for f, w in zip(fr, wr, strict=True))
             for fr, wr in zip(hi.fuel_power_W, hi.wall_heat_fraction, strict=True)
         )
+        # The scalars the step needs, flattened once: attribute chains cost more than the
+        # arithmetic on this path.
+        th, pump, rad, fan = p.thermostat, p.pump, p.radiator, p.fan
+        self._k = (
+            pump.kind == "electric",
+            pump.flow_per_speed_m3_per_rad,
+            pump.max_flow_m3_s,
+            pump.heater_share,
+            p.coolant.density_kg_m3,
+            p.coolant.cp_J_per_kgK,
+            th.time_constant_s,
+            th.heating_temps_K,
+            th.heating_opening,
+            th.cooling_temps_K,
+            th.cooling_opening,
+            th.radiator_share_full_open,
+            p.oil_pump.flow_per_speed_m3_per_rad,
+            p.oil_pump.max_flow_m3_s,
+            p.oil.density_kg_m3,
+            fan.switch_on_K,
+            fan.switch_off_K,
+            fan.air_speed_m_s,
+            rad.ram_coefficient,
+            rad.natural_air_speed_m_s,
+            p.air_density_kg_m3 * rad.face_area_m2,
+            hi.motoring_bmep_Pa,
+            hi.speed_breakpoints_rad_s,
+            hi.bmep_breakpoints_Pa,
+            hi.fuel_power_W,
+            hi.scale / (hi.gas_temperature_K - hi.wall_reference_K),
+            hi.gas_temperature_K,
+        )
+        self._rate_vec = np.array(self._rate_coeffs)
 
     @property
     def total_capacity_J_per_K(self) -> float:
@@ -206,7 +240,35 @@ class Model:
 
     def step(self, state: State, inputs: Inputs, dt_s: float) -> tuple[State, StepInfo]:
         """Advance the network by dt_s with the inputs held over the step."""
-        p = self.params
+        (
+            electric,
+            k_pump,
+            max_pump,
+            heater_share,
+            rho_c,
+            cp_c,
+            tau_pellet,
+            heat_t,
+            heat_o,
+            cool_t,
+            cool_o,
+            rad_share,
+            k_oil,
+            max_oil,
+            rho_oil,
+            fan_on_K,
+            fan_off_K,
+            fan_speed,
+            ram,
+            natural,
+            rho_area,
+            motoring,
+            speed_bp,
+            bmep_bp,
+            fuel_map,
+            gas_coeff,
+            t_gas,
+        ) = self._k
         x0 = state.x
         temps = x0.tolist()
         t_out = temps[ENGINE_OUTLET]
@@ -215,85 +277,75 @@ class Model:
         running = inputs.engine_running and speed > 0.0
 
         # Coolant pump and the thermostat's split of its flow.
-        pump = p.pump
-        if pump.kind == "electric":
+        if electric:
             duty = inputs.coolant_pump_duty
-            vdot = pump.max_flow_m3_s * min(max(duty, 0.0), 1.0) if duty is not None else 0.0
+            vdot = max_pump * min(max(duty, 0.0), 1.0) if duty is not None else 0.0
         else:
-            vdot = min(pump.flow_per_speed_m3_per_rad * speed, pump.max_flow_m3_s) if running else 0.0
-        m_pump = vdot * p.coolant.density_kg_m3
-        th = p.thermostat
-        pellet = t_out + (state.pellet_K - t_out) * math.exp(-dt_s / th.time_constant_s)
-        lower = interp1(pellet, th.heating_temps_K, th.heating_opening)
-        upper = interp1(pellet, th.cooling_temps_K, th.cooling_opening)
-        opening = min(max(state.opening, lower), upper)
-        m_heater = pump.heater_share * m_pump
+            vdot = min(k_pump * speed, max_pump) if running else 0.0
+        m_pump = vdot * rho_c
+        pellet = t_out + (state.pellet_K - t_out) * math.exp(-dt_s / tau_pellet)
+        opening = min(
+            max(state.opening, interp1(pellet, heat_t, heat_o)), interp1(pellet, cool_t, cool_o)
+        )
+        m_heater = heater_share * m_pump
         m_main = m_pump - m_heater
-        m_rad = opening * th.radiator_share_full_open * m_main
+        m_rad = opening * rad_share * m_main
         m_byp = m_main - m_rad
-        op = p.oil_pump
-        vdot_oil = min(op.flow_per_speed_m3_per_rad * speed, op.max_flow_m3_s) if running else 0.0
-        m_oil = vdot_oil * p.oil.density_kg_m3
+        m_oil = min(k_oil * speed, max_oil) * rho_oil if running else 0.0
 
         w = [1.0, t_amb]
         for floor, coeff, exponent, on_coolant in self._links:
             mdot = m_pump if on_coolant else m_oil
             w.append(floor + coeff * mdot**exponent if mdot > 0.0 else floor)
-        cp_c = p.coolant.cp_J_per_kgK
         w += (m_pump * cp_c, m_rad * cp_c, m_byp * cp_c, m_heater * cp_c)
 
         # Radiator: air from ram pressure, natural draught and the fan; epsilon-NTU.
-        fan = p.fan
         fan_on = state.fan_on
         if inputs.fan_duty is None:
-            fan_on = t_out >= fan.switch_on_K or (fan_on and t_out > fan.switch_off_K)
+            fan_on = t_out >= fan_on_K or (fan_on and t_out > fan_off_K)
             fan_duty = 1.0 if fan_on else 0.0
         else:
             fan_duty = min(max(inputs.fan_duty, 0.0), 1.0)
-        rad = p.radiator
-        core_speed = (
-            rad.ram_coefficient * max(inputs.vehicle_speed_m_s, 0.0)
-            + rad.natural_air_speed_m_s
-            + fan_duty * fan.air_speed_m_s
+        v_vehicle = inputs.vehicle_speed_m_s
+        m_air = rho_area * (
+            ram * (v_vehicle if v_vehicle > 0.0 else 0.0) + natural + fan_duty * fan_speed
         )
-        m_air = p.air_density_kg_m3 * rad.face_area_m2 * core_speed
-        g_rad = _radiator_conductance(p, m_rad, m_air)
+        g_rad = _radiator_conductance(self.params, m_rad, m_air)
         w += (g_rad, g_rad * t_amb)
 
         # Wall heat from the maps, driven by the gas-wall temperature difference at the start
         # of the step (explicit: the gas-side conductance is far below the wall's C/dt).
-        hi = p.heat_input
         fuel = 0.0
         wall_W = 0.0
-        if running and inputs.bmep_Pa > hi.motoring_bmep_Pa:
+        if running and inputs.bmep_Pa > motoring:
             fuel, wall = _interp2(
-                hi.speed_breakpoints_rad_s, hi.bmep_breakpoints_Pa, hi.fuel_power_W, self._wall_map,
-                speed, inputs.bmep_Pa,
+                speed_bp, bmep_bp, fuel_map, self._wall_map, speed, inputs.bmep_Pa
             )
-            g_gas = hi.scale * wall / (hi.gas_temperature_K - hi.wall_reference_K)
-            t_gas = hi.gas_temperature_K
-            for node, share in zip(self._gas_nodes, self._gas_shares, strict=True):
+            g_gas = gas_coeff * wall
+            for node, share in self._gas_split:
                 q = g_gas * share * (t_gas - temps[node])
                 w.append(q)
                 wall_W += q
         else:
-            w += (0.0,) * len(self._gas_nodes)
+            w += self._no_gas
         friction = self._friction(speed, temps[OIL]) if running else 0.0
         w.append(friction)
 
         # Sub-steps so that h * A_ii <= 1, then Pade(1,1) scaling and squaring.
-        rate = sum([wk * rk for wk, rk in zip(w, self._rate_coeffs, strict=False)])
+        weights = np.array(w)
+        rate = float(self._rate_vec @ weights)
         squarings = 0 if rate * dt_s <= 1.0 else math.ceil(math.log2(rate * dt_s))
         h = dt_s / (1 << squarings)
-        w.append(2.0 / h)
         n1 = _N + 1
-        mat = (np.array(w) @ self._patterns).reshape(n1, n1)  # (2/h) I + A
+        mat = (weights @ self._patterns).reshape(n1, n1)  # A
+        mat.ravel()[:: n1 + 1] += 2.0 / h  # (2/h) I + A
         if squarings == 0:
             y2 = solve1(mat, x0)
             x1 = (4.0 / h) * y2 - x0
             amb_y, rad_y, c_y = (self._energy @ y2).tolist()
             energy_0 = float(self._c @ x0[:_N])
-            stored_J = (4.0 / h) * c_y - 2.0 * energy_0
+            energy_1 = (4.0 / h) * c_y - energy_0
+            stored_J = energy_1 - energy_0
             amb_int, rad_int = 2.0 * amb_y, 2.0 * rad_y
         else:
             prop = (4.0 / h) * solve(mat, np.eye(n1)) - np.eye(n1)
@@ -304,15 +356,29 @@ class Model:
             x1 = prop @ x0
             integral = h * (sums @ x0) + (0.5 * h) * (x1 - x0)
             amb_y, rad_y, _ = (self._energy @ integral).tolist()
-            stored_J = float(self._c @ (x1[:_N] - x0[:_N]))
+            energy_1 = float(self._c @ x1[:_N])
+            stored_J = energy_1 - float(self._c @ x0[:_N])
             amb_int, rad_int = amb_y, rad_y
 
         radiator_J = g_rad * (rad_int - t_amb * dt_s)
         ambient_J = amb_int - self._amb_total * t_amb * dt_s
         heat_in_J = (wall_W + friction) * dt_s
         info = StepInfo(
-            m_pump, m_rad, m_byp, m_heater, m_oil, m_air, fan_duty, fuel, wall_W, friction,
-            radiator_J / dt_s, ambient_J / dt_s, heat_in_J, radiator_J + ambient_J, stored_J,
+            m_pump,
+            m_rad,
+            m_byp,
+            m_heater,
+            m_oil,
+            m_air,
+            fan_duty,
+            fuel,
+            wall_W,
+            friction,
+            radiator_J / dt_s,
+            ambient_J / dt_s,
+            heat_in_J,
+            radiator_J + ambient_J,
+            stored_J,
             1 << squarings,
         )
         return State(x1, pellet, opening, fan_on), info
@@ -324,7 +390,7 @@ class Model:
         fmep_warm = a + b * n_krpm + c * n_krpm * n_krpm
         vb, va, vc = self._vogel
         ratio = math.exp(va + vb / max(temp_oil_K - vc, 1.0)) / self._nu_ref
-        factor = ratio**f.viscosity_exponent
+        factor: float = ratio**f.viscosity_exponent
         if factor > f.max_cold_factor:
             factor = f.max_cold_factor
         fmep = max(fmep_warm, 0.0) * factor * f.scale
@@ -355,7 +421,9 @@ def _radiator_conductance(p: ThermalParams, m_coolant: float, m_air: float) -> f
     if c_cool <= 1e-9 or c_air <= 1e-9:
         return 0.0
     ua_air = rad.ua_air_ref_W_per_K * (m_air / rad.mdot_air_ref_kg_s) ** rad.air_exponent
-    ua_cool = rad.ua_coolant_ref_W_per_K * (m_coolant / rad.mdot_coolant_ref_kg_s) ** rad.coolant_exponent
+    ua_cool = (
+        rad.ua_coolant_ref_W_per_K * (m_coolant / rad.mdot_coolant_ref_kg_s) ** rad.coolant_exponent
+    )
     ua = 1.0 / (1.0 / ua_air + 1.0 / ua_cool)
     c_min, c_max = (c_cool, c_air) if c_cool < c_air else (c_air, c_cool)
     ntu = ua / c_min

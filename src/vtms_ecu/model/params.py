@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 from bisect import bisect_left
 from dataclasses import dataclass
+from itertools import pairwise
 
 from vtms_ecu.errors import ConfigError
 from vtms_ecu.model.fields import Table
@@ -167,7 +168,9 @@ class ThermalParams:
 
 def _vogel(oil: OilParams) -> tuple[float, float, float]:
     t40, t100, c = 313.15, 373.15, oil.vogel_c_K
-    b = math.log(oil.viscosity_40C_m2_s / oil.viscosity_100C_m2_s) / (1 / (t40 - c) - 1 / (t100 - c))
+    b = math.log(oil.viscosity_40C_m2_s / oil.viscosity_100C_m2_s) / (
+        1 / (t40 - c) - 1 / (t100 - c)
+    )
     a_log = math.log(oil.viscosity_100C_m2_s) - b / (t100 - c)
     return b, a_log, c
 
@@ -180,9 +183,11 @@ def _node(t: Table, key: str) -> int:
 
 
 def _curve(t: Table, prefix: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    temps = t.numbers(f"{prefix}_temps_degC", -40.0, 150.0, min_length=2, increasing=True, unit="degC")
+    temps = t.numbers(
+        f"{prefix}_temps_degC", -40.0, 150.0, min_length=2, increasing=True, unit="degC"
+    )
     opening = t.numbers(f"{prefix}_opening", 0.0, 1.0, length=len(temps))
-    if any(b < a for a, b in zip(opening, opening[1:], strict=False)):
+    if any(b < a for a, b in pairwise(opening)):
         raise ConfigError(f"{t.path(prefix + '_opening')}: must not decrease with temperature")
     return temps, opening
 
@@ -265,7 +270,9 @@ def thermal_params_from_mapping(root: Table, displacement_m3: float) -> ThermalP
     p = root.table("pump")
     pump = PumpParams(
         kind=p.string("kind", ("mechanical", "electric")),
-        flow_per_speed_m3_per_rad=p.number("flow_at_1000rpm_l_min", 0, 500) * 1e-3 / 60
+        flow_per_speed_m3_per_rad=p.number("flow_at_1000rpm_l_min", 0, 500)
+        * 1e-3
+        / 60
         / (1000 * 2 * math.pi / 60),
         max_flow_m3_s=p.number("max_flow_l_min", 0, 1000, lo_open=True, unit="l_min"),
         heater_share=p.number("heater_share", 0, 0.5),
@@ -273,8 +280,10 @@ def thermal_params_from_mapping(root: Table, displacement_m3: float) -> ThermalP
     p.finish(ignore=("assumed", "note"))
     op = root.table("oil_pump")
     oil_pump = OilPumpParams(
-        flow_per_speed_m3_per_rad=op.number("flow_at_1000rpm_l_min", 0, 200, lo_open=True) * 1e-3
-        / 60 / (1000 * 2 * math.pi / 60),
+        flow_per_speed_m3_per_rad=op.number("flow_at_1000rpm_l_min", 0, 200, lo_open=True)
+        * 1e-3
+        / 60
+        / (1000 * 2 * math.pi / 60),
         max_flow_m3_s=op.number("max_flow_l_min", 0, 500, lo_open=True, unit="l_min"),
     )
     op.finish(ignore=("assumed", "note"))
@@ -294,7 +303,9 @@ def thermal_params_from_mapping(root: Table, displacement_m3: float) -> ThermalP
     # Hysteresis: at any temperature the cooling curve is at least as open as the heating one.
     for temp in (*h_t, *c_t):
         if _interp(temp, c_t, c_o) + 1e-9 < _interp(temp, h_t, h_o):
-            raise ConfigError("thermostat.cooling_opening: the cooling curve must lie left of the heating curve")
+            raise ConfigError(
+                "thermostat.cooling_opening: the cooling curve must lie left of the heating curve"
+            )
 
     r = root.table("radiator")
     radiator = RadiatorParams(

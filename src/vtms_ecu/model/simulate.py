@@ -48,9 +48,17 @@ class Trace:
 
     def __post_init__(self) -> None:
         n = len(self.time_s)
-        for name in ("engine_speed_rad_s", "bmep_Pa", "vehicle_speed_m_s", "engine_running", "temp_ambient_K"):
+        for name in (
+            "engine_speed_rad_s",
+            "bmep_Pa",
+            "vehicle_speed_m_s",
+            "engine_running",
+            "temp_ambient_K",
+        ):
             if len(getattr(self, name)) != n:
-                raise ValueError(f"trace: {name} has {len(getattr(self, name))} samples, time_s has {n}")
+                raise ValueError(
+                    f"trace: {name} has {len(getattr(self, name))} samples, time_s has {n}"
+                )
         if n < 2 or np.any(np.diff(self.time_s) <= 0):
             raise ValueError("trace: time_s needs at least two strictly increasing samples")
 
@@ -101,21 +109,32 @@ def simulate(model: Model, trace: Trace, dt_s: float, initial: State | None = No
     chans = np.empty((steps, len(FLOW_CHANNELS)))
     energy = np.empty((steps, 3))
     temps[0], opening[0], pellet[0] = state.temps_K, state.opening, state.pellet_K
-    speed_l, bmep_l, vspeed_l, amb_l, run_l = (a.tolist() for a in (speed, bmep, vspeed, amb, running))
+    speed_l, bmep_l, vspeed_l, amb_l, run_l = (
+        a.tolist() for a in (speed, bmep, vspeed, amb, running)
+    )
     for k in range(steps):
         inputs = Inputs(speed_l[k], bmep_l[k], vspeed_l[k], amb_l[k], run_l[k], pump[k], fan[k])
         state, info = model.step(state, inputs, dt_s)
         temps[k + 1], opening[k + 1], pellet[k + 1] = state.temps_K, state.opening, state.pellet_K
         chans[k] = (
-            info.mdot_coolant_kg_s, info.mdot_radiator_kg_s, info.mdot_bypass_kg_s, info.mdot_heater_kg_s,
-            info.mdot_oil_kg_s, info.mdot_air_kg_s, info.fan_duty, info.fuel_power_W, info.wall_heat_W,
-            info.friction_heat_W, info.radiator_heat_W, info.ambient_heat_W,
+            info.mdot_coolant_kg_s,
+            info.mdot_radiator_kg_s,
+            info.mdot_bypass_kg_s,
+            info.mdot_heater_kg_s,
+            info.mdot_oil_kg_s,
+            info.mdot_air_kg_s,
+            info.fan_duty,
+            info.fuel_power_W,
+            info.wall_heat_W,
+            info.friction_heat_W,
+            info.radiator_heat_W,
+            info.ambient_heat_W,
         )
         energy[k] = (info.heat_in_J, info.rejected_J, info.stored_J)
     chans = np.vstack([chans[:1], chans])
     cumulative = np.vstack([np.zeros((1, 3)), np.cumsum(energy, axis=0)])
     return Result(
-        time_s=t0 + np.arange(steps + 1) * dt_s,
+        time_s=t0 + np.arange(steps + 1, dtype=np.float64) * dt_s,
         temps_K=temps,
         opening=opening,
         pellet_K=pellet,
@@ -150,7 +169,9 @@ def summarize(result: Result) -> dict[str, float | None]:
         "stored_fraction": stored / heat_in if heat_in > 0 else None,
         "rejected_fraction": rejected / heat_in if heat_in > 0 else None,
         "energy_balance_error_J": heat_in - stored - rejected,
-        "thermostat_open_s": float(result.time_s[opened[0]] - result.time_s[0]) if opened.size else None,
+        "thermostat_open_s": float(result.time_s[opened[0]] - result.time_s[0])
+        if opened.size
+        else None,
         "coolant_engine_out_end_degC": float(result.temps_K[-1, ENGINE_OUTLET]) - 273.15,
         "stagnant_coolant_peak_degC": float(result.temps_K[:, HEAD_JACKET].max()) - 273.15,
         "valve_bridge_peak_degC": float(result.temps_K[:, VALVE_BRIDGE].max()) - 273.15,
