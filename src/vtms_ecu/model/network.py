@@ -40,6 +40,7 @@ from vtms_ecu.model.params import (
     OIL,
     RADIATOR,
     ThermalParams,
+    ThermostatParams,
     _vogel,
     interp1,
 )
@@ -206,11 +207,6 @@ class Model:
             pump.heater_share,
             p.coolant.density_kg_m3,
             p.coolant.cp_J_per_kgK,
-            th.time_constant_s,
-            th.heating_temps_K,
-            th.heating_opening,
-            th.cooling_temps_K,
-            th.cooling_opening,
             th.radiator_share_full_open,
             p.oil_pump.flow_per_speed_m3_per_rad,
             p.oil_pump.max_flow_m3_s,
@@ -229,10 +225,28 @@ class Model:
             hi.gas_temperature_K,
         )
         self._rate_vec = np.array(self._rate_coeffs)
+        self._thermostat = th
 
     @property
     def total_capacity_J_per_K(self) -> float:
         return float(self._c.sum())
+
+    def zero_flow_conductance_W_per_K(self) -> FloatArray:
+        """L of C dT/dt = -L (T - T_ambient) with the engine off and both pumps standing [W/K].
+
+        Built from the same patterns as `step` with every flow at zero: conduction, the
+        convection floors and the ambient losses; no advection, no radiator air link (it needs
+        coolant flow), no heat input. Symmetric, and its row sums are the ambient losses.
+        """
+        w = np.zeros(self._patterns.shape[0])
+        w[0] = 1.0  # conduction and ambient losses
+        for k, (floor, _coeff, _exponent, _on_coolant) in enumerate(self._links):
+            w[2 + k] = floor  # after [base, ambient source]: one pattern per convective link
+        n1 = _N + 1
+        a = (w @ self._patterns).reshape(n1, n1)[:_N, :_N]
+        lap = self._c[:, None] * a
+        symmetric: FloatArray = 0.5 * (lap + lap.T)  # undo the round-off of the 1/C row scaling
+        return symmetric
 
     def stored_energy_J(self, state: State, reference_K: float) -> float:
         """Heat stored in the network above a reference temperature."""
@@ -247,11 +261,6 @@ class Model:
             heater_share,
             rho_c,
             cp_c,
-            tau_pellet,
-            heat_t,
-            heat_o,
-            cool_t,
-            cool_o,
             rad_share,
             k_oil,
             max_oil,
@@ -283,9 +292,8 @@ class Model:
         else:
             vdot = min(k_pump * speed, max_pump) if running else 0.0
         m_pump = vdot * rho_c
-        pellet = t_out + (state.pellet_K - t_out) * math.exp(-dt_s / tau_pellet)
-        opening = min(
-            max(state.opening, interp1(pellet, heat_t, heat_o)), interp1(pellet, cool_t, cool_o)
+        pellet, opening = thermostat_step(
+            state.pellet_K, state.opening, t_out, dt_s, self._thermostat
         )
         m_heater = heater_share * m_pump
         m_main = m_pump - m_heater
@@ -399,6 +407,22 @@ class Model:
     def friction_power_W(self, speed_rad_s: float, temp_oil_K: float) -> float:
         """Friction heat: FMEP(speed) at warm oil, raised by the oil's viscosity when cold."""
         return self._friction(speed_rad_s, temp_oil_K)
+
+
+def thermostat_step(
+    pellet_K: float, opening: float, temp_coolant_K: float, dt_s: float, th: ThermostatParams
+) -> tuple[float, float]:
+    """The wax thermostat over one step: (pellet temperature, opening) after it.
+
+    The pellet lags the coolant around it as a first-order element (exact for a constant
+    coolant temperature over the step). The opening moves along the heating curve while the
+    pellet warms beyond it, along the cooling curve while it cools below it, and stays where
+    it is in between: the hysteresis band of a real wax element.
+    """
+    pellet = temp_coolant_K + (pellet_K - temp_coolant_K) * math.exp(-dt_s / th.time_constant_s)
+    lower = interp1(pellet, th.heating_temps_K, th.heating_opening)
+    upper = interp1(pellet, th.cooling_temps_K, th.cooling_opening)
+    return pellet, min(max(opening, lower), upper)
 
 
 def _laplace(m: FloatArray, a: int, b: int, g: float) -> None:
