@@ -14,6 +14,7 @@ from pathlib import Path
 
 from vtms_ecu.errors import ConfigError
 from vtms_ecu.model.driver import DrivelineParams
+from vtms_ecu.model.effects import parse_effects, with_effects
 from vtms_ecu.model.fields import Table
 from vtms_ecu.model.params import ThermalParams, thermal_params_from_mapping
 
@@ -106,6 +107,7 @@ def vehicle_from_mapping(
     effects_raw = root.raw("effects") if root.has("effects") else []
     if not isinstance(effects_raw, list) or not all(isinstance(x, dict) for x in effects_raw):
         raise ConfigError("effects: expected an array of tables [[effects]]")
+    thermal = with_effects(thermal, parse_effects(effects_raw))  # model/effects.py
     root.finish()
     return Vehicle(
         id=vid,

@@ -6,7 +6,6 @@ import dataclasses
 import math
 import sys
 import time
-from importlib import resources
 from typing import Any
 
 import numpy as np
@@ -14,10 +13,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vtms_ecu.vehicle import reference_vehicle_path
 from vtms_ecu.cycles import load_cycle
 from vtms_ecu.errors import ConfigError, DataError
 from vtms_ecu.model.driver import DrivelineParams, DriveTrace, drive
+from vtms_ecu.vehicle import reference_vehicle_path
 
 if sys.version_info >= (3, 11):
     import tomllib

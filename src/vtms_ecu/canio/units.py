@@ -37,11 +37,11 @@ PERCENT_TO_FRACTION = 0.01
 MS_TO_S = 1.0e-3
 
 
-def degc_to_K(temp_degC: float) -> float:  # noqa: N802, N803 - SI unit suffixes keep their case
+def degc_to_K(temp_degC: float) -> float:
     """degC -> K."""
     return temp_degC + ZERO_DEGC_K
 
 
-def K_to_degc(temp_K: float) -> float:  # noqa: N802, N803
+def K_to_degc(temp_K: float) -> float:
     """K -> degC."""
     return temp_K - ZERO_DEGC_K

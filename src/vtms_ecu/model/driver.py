@@ -22,7 +22,6 @@ on overrun the wheels deliver engine torque * i = wheel torque * eta.
 
 # Unit suffixes keep their SI case (bmep_Pa, power_W), STYLE.md section 2; pep8-naming
 # would lower-case them.
-# ruff: noqa: N803, N806, N815
 
 from __future__ import annotations
 

@@ -28,6 +28,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from vtms_ecu.model.effects import EffectContext
 from vtms_ecu.model.linalg import FloatArray, solve, solve1
 from vtms_ecu.model.params import (
     BLOCK_JACKET,
@@ -162,6 +163,9 @@ class Model:
         fric[OIL, _ONE] = -p.friction.oil_share
         fric[BLOCK_LINER, _ONE] = -(1.0 - p.friction.oil_share)
         patterns.append(fric)
+        self._effects = tuple(e for e in p.effects if e.has_terms)  # model/effects.py
+        for effect in self._effects:
+            patterns += effect.patterns()
         self._gas_split = tuple(p.heat_input.split)
         self._no_gas = (0.0,) * len(self._gas_split)
         # Row-scale by 1/C: the patterns then build A = C^-1 L (the constant row stays zero).
@@ -338,6 +342,13 @@ class Model:
             w += self._no_gas
         friction = self._friction(speed, temps[OIL]) if running else 0.0
         w.append(friction)
+        if self._effects:
+            ctx = EffectContext(
+                temps, t_amb, v_vehicle, speed, inputs.bmep_Pa, fuel, friction, m_pump,
+                m_heater * cp_c, opening, g_rad, fan_duty,
+            )  # fmt: skip
+            for effect in self._effects:
+                w += effect.weights(ctx, effect.values)
 
         # Sub-steps so that h * A_ii <= 1, then Pade(1,1) scaling and squaring.
         weights = np.array(w)

@@ -26,6 +26,7 @@ import math
 from bisect import bisect_left
 from dataclasses import dataclass
 from itertools import pairwise
+from typing import Any
 
 from vtms_ecu.errors import ConfigError
 from vtms_ecu.model.fields import Table
@@ -160,6 +161,7 @@ class ThermalParams:
     displacement_m3: float
     air_cp_J_per_kgK: float = 1006.0
     air_density_kg_m3: float = 1.2
+    effects: tuple[Any, ...] = ()  # model/effects.py records; none: the plain network
 
     def oil_viscosity_m2_s(self, temp_K: float) -> float:
         b, a_log, c = _vogel(self.oil)
