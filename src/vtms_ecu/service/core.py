@@ -444,8 +444,8 @@ def drive_frames(
 
     Ticks fall at ``start_ns + k * period_ns`` (``start_ns`` defaults to the first frame's
     time); a frame at exactly a tick time is fed before that tick. Yields ``(tick_ns,
-    output frames)`` for every tick up to and including the last frame's time. This is how
-    replay and tests drive the core with frame timestamps.
+    output frames)`` for every tick up to the first grid time at or after the last frame.
+    This is how replay and tests drive the core with frame timestamps.
     """
     period = core.period_ns
     next_ns = start_ns
