@@ -16,6 +16,9 @@ from vtms_ecu.errors import VtmsError
 SUBCOMMANDS: dict[str, str] = {
     "simulate": "simulate",
     "bench": "bench",
+    "run": "run",
+    "vehicle": "vehicle",
+    "demo": "demo",
     # further subcommands: one line each, "name": "module under vtms_ecu.cli"
 }
 

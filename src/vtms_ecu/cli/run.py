@@ -1,0 +1,95 @@
+"""`vtms-ecu run`: the live daemon on a CAN bus (SocketCAN vcan0 by default)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser(
+        "run",
+        help="run the daemon: inputs from CAN, virtual temperatures to CAN",
+        description="Run the virtual temperature sensors on a CAN bus until SIGTERM/SIGINT. "
+        "Settings: defaults < --config FILE < VTMS_* environment < these options.",
+    )
+    add_bus_arguments(p)
+    p.add_argument("--config", type=Path, help="TOML configuration file")
+    p.add_argument("--dbc", help="DBC file (default: the packaged contract)")
+    p.add_argument("--vehicle", help="vehicle file (default: the packaged reference vehicle)")
+    p.add_argument("--dt", dest="dt_s", type=float, help="model step [s] (default: vehicle's)")
+    p.add_argument(
+        "--log-level",
+        dest="service_log_level",
+        choices=("debug", "info", "warning", "error"),
+        help="log level of the daemon (default: info)",
+    )
+    p.add_argument(
+        "--duration", type=float, help="stop after this many seconds (default: run until stopped)"
+    )
+    p.set_defaults(run=run)
+
+
+def add_bus_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--interface", help="python-can interface (default: socketcan)")
+    p.add_argument("--channel", help="bus channel (default: vcan0)")
+    p.add_argument(
+        "--fd", action=argparse.BooleanOptionalAction, default=None, help="open the bus as CAN FD"
+    )
+    p.add_argument("--bitrate", type=int, help="bit rate [bit/s] for interfaces that set it")
+
+
+def install_stop_handlers(stop: threading.Event) -> None:
+    """SIGTERM and SIGINT set ``stop``: the loop ends cleanly within one period."""
+
+    def handler(signum: int, frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+def run(args: argparse.Namespace) -> int:
+    from vtms_ecu.service.lean import import_can_lean
+
+    import_can_lean()
+    from vtms_ecu.config import load_config
+    from vtms_ecu.service.clock import MonotonicClock
+    from vtms_ecu.service.core import ServiceCore
+    from vtms_ecu.service.daemon import BusLink, BusSpec, Daemon, open_bus
+    from vtms_ecu.service.logfmt import kv
+    from vtms_ecu.service.notify import Notifier
+
+    cli = {
+        "interface": args.interface,
+        "channel": args.channel,
+        "fd": args.fd,
+        "bitrate": args.bitrate,
+        "dbc": args.dbc,
+        "vehicle": args.vehicle,
+        "dt_s": args.dt_s,
+        "log_level": args.service_log_level,
+    }
+    config = load_config(args.config, cli=cli)
+    logging.getLogger().setLevel(config.log_level.upper())
+    stop = threading.Event()
+    install_stop_handlers(stop)
+    core = ServiceCore.from_config(config)
+    spec = BusSpec.from_config(config, core.can_filters())
+    clock = MonotonicClock()
+    link = BusLink(lambda: open_bus(spec), clock, name=spec.describe())
+    link.open()
+    daemon = Daemon(core, link, clock, notifier=Notifier())
+    until = None
+    if args.duration is not None:
+        until = clock.now_ns() + round(args.duration * 1e9)
+    logging.getLogger("vtms_ecu.service").info(
+        kv("starting", bus=spec.describe(), vehicle=core.vehicle.id, dt_s=core.dt_s)
+    )
+    code = daemon.run(stop, until_ns=until)
+    sys.stdout.flush()
+    return code
