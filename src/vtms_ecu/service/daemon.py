@@ -308,6 +308,7 @@ class Daemon:
             else:
                 core.on_frame(msg, clock.now_ns())
         notifier.stopping()
+        notifier.close()
         self._stop(clock.now_ns())
         return 0
 

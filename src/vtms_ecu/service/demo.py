@@ -191,7 +191,7 @@ def run_demo(
     finally:
         vehicle_bus.shutdown()
     summary.wall_s = time.perf_counter() - wall0
-    summary.simulated_s = clock.now_ns() / _NS
+    summary.simulated_s = min(clock.now_ns(), end_ns) / _NS
     counters = daemon.all_counters()
     summary.counters = counters
     summary.frames_in = counters["rx.total"]
