@@ -9,6 +9,7 @@ import json
 # Suite name -> "module:function"; the function takes quick: bool and returns a Report.
 BENCHMARKS: dict[str, str] = {
     "model": "vtms_ecu.model_bench:run",
+    "service": "vtms_ecu.service.bench:run",
 }
 
 
@@ -21,12 +22,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument(
         "--quick", action="store_true", help="shorter runs (a smoke test, not the figures)"
     )
+    p.add_argument("--duration", type=float, help="run length [s] of timed suites (service: 600)")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     module, func = BENCHMARKS[args.suite].split(":")
-    report = getattr(importlib.import_module(module), func)(args.quick)
+    extra = {"duration_s": args.duration} if args.duration is not None else {}
+    report = getattr(importlib.import_module(module), func)(args.quick, **extra)
     if args.json:
         print(json.dumps(report.as_dict()))
     else:

@@ -9,6 +9,8 @@ import sys
 import threading
 from pathlib import Path
 
+from vtms_ecu.errors import ConfigError
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser(
@@ -30,6 +32,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     )
     p.add_argument(
         "--duration", type=float, help="stop after this many seconds (default: run until stopped)"
+    )
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run the loop under SCHED_FIFO priority N (1-99; needs CAP_SYS_NICE; default off)",
     )
     p.set_defaults(run=run)
 
@@ -60,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     from vtms_ecu.config import load_config
     from vtms_ecu.service.clock import MonotonicClock
     from vtms_ecu.service.core import ServiceCore
-    from vtms_ecu.service.daemon import BusLink, BusSpec, Daemon, open_bus
+    from vtms_ecu.service.daemon import BusLink, BusSpec, Daemon, open_bus, set_realtime_priority
     from vtms_ecu.service.logfmt import kv
     from vtms_ecu.service.notify import Notifier
 
@@ -83,6 +92,9 @@ def run(args: argparse.Namespace) -> int:
     clock = MonotonicClock()
     link = BusLink(lambda: open_bus(spec), clock, name=spec.describe())
     link.open()
+    if not 0 <= args.rt_priority <= 99:
+        raise ConfigError(f"--rt-priority: {args.rt_priority} outside [0, 99]")
+    set_realtime_priority(args.rt_priority)
     daemon = Daemon(core, link, clock, notifier=Notifier())
     until = None
     if args.duration is not None:

@@ -16,6 +16,7 @@ Nothing the bus does ends the loop; only the stop event does.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -30,7 +31,7 @@ from .core import ServiceCore
 from .logfmt import RateLimiter, kv
 from .notify import Notifier
 
-__all__ = ["BusLink", "BusSpec", "Daemon", "open_bus"]
+__all__ = ["BusLink", "BusSpec", "Daemon", "open_bus", "set_realtime_priority"]
 
 _log = logging.getLogger(__name__)
 _NS = 1_000_000_000
@@ -81,6 +82,22 @@ def open_bus(spec: BusSpec) -> can.BusABC:
         return can.Bus(**kwargs)  # type: ignore[arg-type]
     except can.CanInterfaceNotImplementedError as exc:
         raise ConfigError(f"interface {spec.interface!r}: {exc}") from exc
+
+
+def set_realtime_priority(priority: int) -> bool:
+    """Run the calling thread under SCHED_FIFO at ``priority`` (1..99); 0 does nothing.
+
+    Needs CAP_SYS_NICE (root, or systemd's CPUSchedulingPolicy); without it a warning is
+    logged and the thread keeps its policy. True if the policy was set.
+    """
+    if priority <= 0:
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError, ValueError) as exc:
+        _log.warning(kv("realtime_priority_refused", priority=priority, error=exc))
+        return False
+    return True
 
 
 class BusLink:
