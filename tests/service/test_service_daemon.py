@@ -298,3 +298,15 @@ def test_notifier_without_socket_does_nothing() -> None:
     missing = Notifier({"NOTIFY_SOCKET": "/nonexistent/sock"})
     assert missing.ready() is False
     missing.close()
+
+
+def test_status_line_every_minute(rig, caplog) -> None:
+    caplog.set_level("INFO", logger="vtms_ecu.service.daemon")
+    rig.schedule_nominal(0, 61 * S)
+    rig.run(61 * S)
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("status ")]
+    assert len(lines) == 1
+    assert "mode=NORMAL faults=0x0000" in lines[0]
+    # 60 s of 70 frames/s: the frames sent at 60 s itself are read after that tick (the loop
+    # ticks as soon as the deadline has come).
+    assert "rx_used=4200" in lines[0]

@@ -39,6 +39,8 @@ _NS = 1_000_000_000
 _CAN_ERR_BUSOFF = 0x00000040
 #: A lag above this is worth a (rate-limited) warning [ns].
 LAG_WARN_NS = 10_000_000
+#: Period of the status log line (and systemd STATUS=) [ns].
+STATUS_PERIOD_NS = 60 * _NS
 #: Consecutive failed sends after which the bus is reopened (one second of outputs).
 SEND_FAILURES_BEFORE_REOPEN = 20
 
@@ -253,6 +255,7 @@ class Daemon:
         self._tick_hooks: list[TickHook] = []
         self._stop_hooks: list[TickHook] = []
         self._limiter = RateLimiter(_log)
+        self._next_status_ns: int | None = None
         self.counters: dict[str, int] = {
             "loop.deadline_missed": 0,
             "loop.skipped_ticks": 0,
@@ -336,6 +339,27 @@ class Daemon:
             self._limiter.log(logging.WARNING, "lag", t_ns, "loop_lag", lag_ms=lag_ns / 1e6)
         for hook in self._tick_hooks:
             self._call(hook, t_ns)
+        if self._next_status_ns is None:
+            self._next_status_ns = t_ns + STATUS_PERIOD_NS
+        elif t_ns >= self._next_status_ns:
+            self._next_status_ns += STATUS_PERIOD_NS
+            self._log_status()
+
+    def _log_status(self) -> None:
+        status = self.core.status()
+        c = status.counters
+        text = kv(
+            "status",
+            mode=status.mode.name,
+            faults=f"0x{int(status.faults):04x}",
+            rx_used=c["rx.used"],
+            rx_rejected=c["rx.rejected"],
+            tx=c["tx.VirtualTemps"] + c["tx.VirtualTempStatus"],
+            deadline_missed=self.counters["loop.deadline_missed"],
+            lag_max_ms=self.counters["loop.lag_max_ns"] / 1e6,
+        )
+        _log.info(text)
+        self.notifier.status(text)
 
     def _stop(self, t_ns: int) -> None:
         for hook in self._stop_hooks:
