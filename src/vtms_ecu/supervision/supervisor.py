@@ -1,82 +1,78 @@
-"""Input supervision, first version: timeouts, E2E debounce, range checks, modes, substitutes.
+"""Input and model supervision: timeouts, E2E, range, rate, frozen, combinations, modes.
 
-The service core calls :meth:`Supervisor.on_frame` once per received input frame and
-:meth:`Supervisor.on_tick` once per real-time tick; each returns a verdict. Pure: time comes in
-as ``t_ns`` arguments, nothing here reads a clock, logs or touches a bus.
+The service core calls :meth:`Supervisor.on_frame` once per received input frame,
+:meth:`Supervisor.on_tick` at the start of each real-time tick (model inputs, substitutes, the
+measurement the observer may use) and :meth:`Supervisor.on_model` after the model step (the
+final faults, mode and qualifiers to publish, and whether to re-initialise the state). Pure:
+time comes in as ``t_ns``; nothing here reads a clock, logs or touches a bus.
 
-Rules of this version (issue 4 extends them: observer, gradients, frozen signals, rationality):
+Rules (the fallback table in the README lists them with their detection times):
 
 * **timeout**: a message whose last usable frame is older than ``timeout_cycles`` times its
   ``GenMsgCycleTime`` (counted from the first tick while it never came) sets its TIMEOUT bit;
-  the next usable frame clears it. :attr:`TickVerdict.timed_out` lists the messages that
-  timed out at this tick, so that the caller resets their E2E counter state.
-* **E2E**: a debounce counter per message goes up by one for each rejected frame (CRC,
-  counter, length) and down by one for each accepted frame; the E2E bit is set when it reaches
-  ``e2e_fault_after`` and cleared when it is back at zero.
-* **range**: an accepted frame's signal outside its limits (the DBC's physical range) is not
-  used and sets its IMPLAUSIBLE bit (``CoolantSensorFault`` for the coolant sensor) until an
-  in-range value arrives.
-* **substitutes** (all err hot): vehicle speed missing -> 0 (no ram air); ambient missing ->
-  the last good value for ``ambient_hold_s``, then ``conservative_ambient_K``; cooling-circuit
-  data missing -> no pump command, fan off; engine data missing -> the engine assumed running
-  at the fallback operating point (full load), so that the valve bridge can only err hot.
-* **mode**: INIT until every input message was usable once (or the start-up window, the
-  longest timeout, has passed); then FALLBACK while engine data is missing or the model state
-  was invalid, DEGRADED while any other input is missing or substituted or the loop overran,
-  NORMAL otherwise. A worse mode applies at once; a better one only after it has held for
-  ``recovery_s`` (hysteresis). Qualifiers follow the mode (INIT 3, NORMAL 0, DEGRADED 1,
-  FALLBACK 2).
+  the next usable frame clears it. :attr:`TickVerdict.timed_out` lists the messages that timed
+  out at this tick, so that the caller resets their E2E counter state.
+* **E2E**: a debounce counter per message goes up by one per rejected frame (CRC, counter,
+  length) and down by one per accepted frame; the E2E bit is set at ``e2e_fault_after`` and
+  cleared back at zero. A rejected frame's values are never used.
+* **range**: a value outside the DBC range or its physical limits is not used and sets the
+  signal's IMPLAUSIBLE bit (``CoolantSensorFault`` for the sensor) until an in-range value comes.
+* **rate**: a value that moved faster than its :class:`~vtms_ecu.supervision.checks.RateLimit`
+  (a coolant temperature does not jump 9 K in a second) is not used; the same bit holds for
+  the limit's ``hold_s`` after the last violation.
+* **frozen**: the coolant sensor constant while the model's engine-out coolant, with coolant
+  flowing, moved a lot (``CoolantSensorFault``).
+* **combination**: engine speed clearly above cranking with ``EngineRunning`` = 0, running with
+  the crankshaft standing, or load without the engine running, for ``combination_debounce_s``:
+  ``InputCombinationImplausible``; the engine data are then not used.
+* **substitutes** (all err hot): engine data unusable -> the engine running at the fallback
+  operating point (full load); vehicle speed -> 0 (no ram air); ambient -> the last good value
+  for ``ambient_hold_s``, then ``conservative_ambient_K``; pump and fan -> not commanded / off.
+* **model** (:mod:`~vtms_ecu.supervision.model_monitor`): an invalid state or energy balance
+  and the rationality of the engine-out coolant against the sensor; both re-initialise.
+* **mode**: INIT until every input message was usable once (or the start-up window, the longest
+  timeout, has passed); FALLBACK while engine data are unusable or the model state was invalid;
+  DEGRADED while anything else is faulty or substituted, and for ``fallback_recovery_s`` after
+  a FALLBACK; NORMAL otherwise. A worse mode applies at once; the published mode is the worst
+  target of the last ``recovery_s`` (hysteresis). Qualifiers follow the mode (INIT 3, NORMAL 0,
+  DEGRADED 1, FALLBACK 2); while the sensor is not plausible ``CoolantTempEngineOutModel`` is
+  its substitute (qualifier 2).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
-from typing import TypeGuard
+from dataclasses import dataclass, field, replace
 
 from vtms_ecu.canio.faults import E2E_FAULT, TIMEOUT_FAULT, FaultFlag, Qualifier, ServiceMode
+from vtms_ecu.supervision.checks import FrozenCheck, Hold, RateCheck
+from vtms_ecu.supervision.diagnostics import FaultStatistics
+from vtms_ecu.supervision.inputs import (
+    AMBIENT_FAULTS,
+    COOLANT_DATA_FAULTS,
+    COOLANT_SENSOR_FAULTS,
+    ENGINE_FAULTS,
+    INPUT_SIGNALS,
+    RANGE_FAULT,
+    VEHICLE_SPEED_FAULTS,
+    CombinationCheck,
+    SiValue,
+    SupervisionParams,
+    is_number,
+)
+from vtms_ecu.supervision.model_monitor import ModelCheck, ModelMonitor
 
 __all__ = [
     "ENGINE_FAULTS",
     "INPUT_SIGNALS",
     "RANGE_FAULT",
     "FrameVerdict",
+    "ModelCheck",
     "Qualifiers",
     "SupervisionParams",
     "Supervisor",
     "TickVerdict",
 ]
-
-SiValue = float | bool | None
-
-#: The SI input quantities of each input message (names as in ``vtms_ecu.canio.si``).
-INPUT_SIGNALS: dict[str, tuple[str, ...]] = {
-    "EngineData": ("engine_speed_rad_s", "bmep_Pa", "engine_running"),
-    "VehicleData": ("vehicle_speed_m_s", "temp_ambient_K"),
-    "CoolantData": ("temp_coolant_engine_out_K", "coolant_pump_duty", "fan_duty"),
-}
-
-#: The fault bit a value outside its range sets; signals without a bit only degrade the mode.
-RANGE_FAULT: dict[str, FaultFlag] = {
-    "engine_speed_rad_s": FaultFlag.ENGINE_SPEED_IMPLAUSIBLE,
-    "bmep_Pa": FaultFlag.BMEP_IMPLAUSIBLE,
-    "vehicle_speed_m_s": FaultFlag.VEHICLE_SPEED_IMPLAUSIBLE,
-    "temp_ambient_K": FaultFlag.AMBIENT_TEMP_IMPLAUSIBLE,
-    "temp_coolant_engine_out_K": FaultFlag.COOLANT_SENSOR_FAULT,
-}
-
-#: Faults that leave the model without its heat input: FALLBACK with the engine substitute.
-ENGINE_FAULTS = (
-    FaultFlag.ENGINE_DATA_TIMEOUT
-    | FaultFlag.ENGINE_DATA_E2E
-    | FaultFlag.ENGINE_SPEED_IMPLAUSIBLE
-    | FaultFlag.BMEP_IMPLAUSIBLE
-)
-_VEHICLE_DATA_FAULTS = FaultFlag.VEHICLE_DATA_TIMEOUT | FaultFlag.VEHICLE_DATA_E2E
-_VEHICLE_SPEED_FAULTS = _VEHICLE_DATA_FAULTS | FaultFlag.VEHICLE_SPEED_IMPLAUSIBLE
-_AMBIENT_FAULTS = _VEHICLE_DATA_FAULTS | FaultFlag.AMBIENT_TEMP_IMPLAUSIBLE
-_COOLANT_DATA_FAULTS = FaultFlag.COOLANT_DATA_TIMEOUT | FaultFlag.COOLANT_DATA_E2E
-_COOLANT_SENSOR_FAULTS = _COOLANT_DATA_FAULTS | FaultFlag.COOLANT_SENSOR_FAULT
 
 _SEVERITY = {ServiceMode.NORMAL: 0, ServiceMode.DEGRADED: 1, ServiceMode.FALLBACK: 2}
 _QUALIFIER_OF_MODE = {
@@ -85,22 +81,8 @@ _QUALIFIER_OF_MODE = {
     ServiceMode.DEGRADED: Qualifier.DEGRADED,
     ServiceMode.FALLBACK: Qualifier.SUBSTITUTE,
 }
+_FALLBACK_FAULTS = ENGINE_FAULTS | FaultFlag.MODEL_STATE_INVALID
 _NS = 1_000_000_000
-
-
-@dataclass(frozen=True)
-class SupervisionParams:
-    """Thresholds of the supervision; the fallback operating point comes from the vehicle."""
-
-    fallback_engine_speed_rad_s: float
-    fallback_bmep_Pa: float
-    timeout_cycles: float = 10.0
-    e2e_fault_after: int = 5
-    recovery_s: float = 2.0
-    ambient_hold_s: float = 600.0
-    conservative_ambient_K: float = 313.15  # 40 degC: a hot day, less cooling, errs hot
-    loop_overrun_hold_s: float = 5.0
-    model_invalid_hold_s: float = 10.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -132,7 +114,11 @@ class TickVerdict:
     ``inputs`` holds the model's boundary signals by SI name (the fields of
     ``vtms_ecu.model.network.Inputs``), substitutes included. ``initial_temp_K`` is the
     temperature a cold start would give every node: the measured coolant, else the ambient.
-    ``start_model`` is True at the tick where INIT ends.
+    ``start_model`` is True at the tick where INIT ends. ``measurement_K`` is the plausible
+    coolant sensor value the observer may correct with (None: run open loop).
+    ``reinit_K`` (from :meth:`Supervisor.on_model`) asks to re-initialise the model state from
+    that coolant temperature; ``valve_bridge_margin_K`` is added to the published valve bridge
+    (non-zero in FALLBACK: it errs hot).
     """
 
     t_ns: int
@@ -144,6 +130,10 @@ class TickVerdict:
     initial_temp_K: float
     start_model: bool = False
     timed_out: tuple[str, ...] = ()
+    measurement_K: float | None = None
+    reinit_K: float | None = None
+    valve_bridge_margin_K: float = 0.0
+    reason: str = ""
 
 
 @dataclass
@@ -159,58 +149,67 @@ class _Message:
 class _Signal:
     lo: float
     hi: float
+    rate: RateCheck | None = None
+    rate_hold: Hold | None = None
     value: SiValue = None
     good_ns: int | None = None
     implausible: bool = False
 
-
-@dataclass
-class _Hold:
-    """A fault that stays active for a hold time after its last occurrence."""
-
-    hold_ns: int
-    last_ns: int | None = None
-
-    def active(self, t_ns: int) -> bool:
-        return self.last_ns is not None and t_ns - self.last_ns < self.hold_ns
+    def faulty(self, t_ns: int) -> bool:
+        return self.implausible or (self.rate_hold is not None and self.rate_hold.active(t_ns))
 
 
 @dataclass
 class _ModeFilter:
-    """Worse at once, better only after ``recovery_ns`` of holding the better target."""
+    """The worst target of the last ``recovery_ns``; DEGRADED at least after a FALLBACK."""
 
     recovery_ns: int
-    mode: ServiceMode = ServiceMode.INIT
-    better_since_ns: int | None = None
+    fallback_recovery_ns: int
+    _last_ns: dict[ServiceMode, int] = field(default_factory=dict)
 
     def update(self, target: ServiceMode, t_ns: int) -> ServiceMode:
-        if self.mode is ServiceMode.INIT or _SEVERITY[target] >= _SEVERITY[self.mode]:
-            self.mode, self.better_since_ns = target, None
-        elif self.better_since_ns is None:
-            self.better_since_ns = t_ns
-        elif t_ns - self.better_since_ns >= self.recovery_ns:
-            self.mode, self.better_since_ns = target, None
-        return self.mode
+        self._last_ns[target] = t_ns
+        mode = target
+        for candidate, last in self._last_ns.items():
+            if _SEVERITY[candidate] > _SEVERITY[mode] and t_ns - last < self.recovery_ns:
+                mode = candidate
+        fallback = self._last_ns.get(ServiceMode.FALLBACK)
+        if (
+            mode is ServiceMode.NORMAL
+            and fallback is not None
+            and t_ns - fallback < self.fallback_recovery_ns
+        ):
+            mode = ServiceMode.DEGRADED
+        return mode
 
 
 @dataclass
 class Supervisor:
-    """Bookkeeping of the inputs; call :meth:`on_frame` per frame and :meth:`on_tick` per tick.
+    """Bookkeeping of inputs and model; call on_frame per frame, on_tick + on_model per tick.
 
     ``cycle_times_ns`` gives each input message's cycle time, ``limits`` each SI input's
-    (min, max) range; signals without limits (``engine_running``) are not range-checked.
+    (min, max) range from the DBC; the params' physical limits narrow them. Signals without
+    limits (``engine_running``) are not range-checked.
     """
 
     cycle_times_ns: Mapping[str, int]
     limits: Mapping[str, tuple[float, float]]
     params: SupervisionParams
+    statistics: FaultStatistics = field(init=False, default_factory=FaultStatistics)
     _messages: dict[str, _Message] = field(init=False)
     _signals: dict[str, _Signal] = field(init=False)
     _start_ns: int | None = field(init=False, default=None)
     _initialised: bool = field(init=False, default=False)
-    _overrun: _Hold = field(init=False)
-    _model_invalid: _Hold = field(init=False)
+    _overrun: Hold = field(init=False)
+    _model_invalid: Hold = field(init=False)
+    _restored: Hold = field(init=False)
     _mode: _ModeFilter = field(init=False)
+    _frozen: FrozenCheck = field(init=False)
+    _combination: CombinationCheck = field(init=False)
+    _monitor: ModelMonitor = field(init=False)
+    _divergence: bool = field(init=False, default=False)
+    _raw_measured_K: float | None = field(init=False, default=None)
+    _last: TickVerdict | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
         p = self.params
@@ -221,15 +220,26 @@ class Supervisor:
             name: _Message(round(p.timeout_cycles * self.cycle_times_ns[name]))
             for name in INPUT_SIGNALS
         }
-        unbounded = (-float("inf"), float("inf"))
-        self._signals = {
-            name: _Signal(*self.limits.get(name, unbounded))
-            for names in INPUT_SIGNALS.values()
-            for name in names
-        }
-        self._overrun = _Hold(round(p.loop_overrun_hold_s * _NS))
-        self._model_invalid = _Hold(round(p.model_invalid_hold_s * _NS))
-        self._mode = _ModeFilter(round(p.recovery_s * _NS))
+        self._signals = {}
+        for names in INPUT_SIGNALS.values():
+            for name in names:
+                lo, hi = self.limits.get(name, (-float("inf"), float("inf")))
+                plo, phi = p.physical_limits.get(name, (lo, hi))
+                s = _Signal(max(lo, plo), min(hi, phi))
+                limit = p.rate_limits.get(name)
+                if limit is not None:
+                    s.rate = RateCheck(limit)
+                    s.rate_hold = Hold(round(limit.hold_s * _NS))
+                self._signals[name] = s
+        self._overrun = Hold(round(p.loop_overrun_hold_s * _NS))
+        self._model_invalid = Hold(round(p.model_invalid_hold_s * _NS))
+        self._restored = Hold(round(p.restored_untrusted_hold_s * _NS))
+        self._mode = _ModeFilter(round(p.recovery_s * _NS), round(p.fallback_recovery_s * _NS))
+        self._frozen = FrozenCheck(
+            p.frozen_window_s, 1.0, p.frozen_sensor_span_K, p.frozen_model_span_K
+        )
+        self._combination = CombinationCheck(p)
+        self._monitor = ModelMonitor(p.model)
 
     @property
     def startup_window_ns(self) -> int:
@@ -259,25 +269,53 @@ class Supervisor:
                 continue
             s = self._signals[name]
             value = values[name]
-            if _is_number(value) and not s.lo <= value <= s.hi:  # NaN is out of range too
+            if is_number(value) and not s.lo <= value <= s.hi:  # NaN is out of range too
                 s.implausible = True
                 rejected.append(name)
                 continue
             s.implausible = False
+            if s.rate is not None and is_number(value) and s.rate.update(t_ns, float(value)):
+                assert s.rate_hold is not None
+                s.rate_hold.trigger(t_ns)
+            if s.rate_hold is not None and s.rate_hold.active(t_ns):
+                rejected.append(name)
+                continue
             s.value = value
             s.good_ns = t_ns
+        if message == "EngineData":
+            sig = self._signals
+            self._combination.update(
+                t_ns,
+                sig["engine_speed_rad_s"].value,
+                sig["bmep_Pa"].value,
+                sig["engine_running"].value,
+            )
         return FrameVerdict(message, True, tuple(rejected))
 
     def report_model_invalid(self, t_ns: int) -> None:
-        """The model state was not finite (or out of bounds) and has been re-initialised."""
-        self._model_invalid.last_ns = t_ns
+        """The model state was not usable and has been re-initialised (also via on_model)."""
+        self._model_invalid.trigger(t_ns)
+
+    def report_restored(self, t_ns: int, trusted: bool) -> None:
+        """The persistence restored a state (``trusted``) or rejected/distrusts it.
+
+        An untrusted state (stale, wrong vehicle, failed checks) means the service started from
+        the sensor instead: ``RestoredStateUntrusted`` and DEGRADED for
+        ``restored_untrusted_hold_s`` while the metal temperatures settle.
+        """
+        if trusted:
+            self._restored.clear()
+        else:
+            self._restored.trigger(t_ns)
 
     def on_tick(self, t_ns: int, deadline_missed: bool = False) -> TickVerdict:
-        """The faults, mode, qualifiers and model inputs at ``t_ns``."""
+        """The input faults, mode, qualifiers and model inputs at ``t_ns``."""
         if self._start_ns is None:
             self._start_ns = t_ns
+        if self._last is not None:
+            self.statistics.record(self._last.t_ns, self._last.faults, self._last.mode)
         if deadline_missed:
-            self._overrun.last_ns = t_ns
+            self._overrun.trigger(t_ns)
         faults = FaultFlag(0)
         timed_out: list[str] = []
         for name, m in self._messages.items():
@@ -291,12 +329,24 @@ class Supervisor:
             if m.e2e_fault:
                 faults |= E2E_FAULT[name]
         for name, s in self._signals.items():
-            if s.implausible and name in RANGE_FAULT:
+            if name in RANGE_FAULT and s.faulty(t_ns):
                 faults |= RANGE_FAULT[name]
-        if self._overrun.active(t_ns):
-            faults |= FaultFlag.LOOP_OVERRUN
-        if self._model_invalid.active(t_ns):
-            faults |= FaultFlag.MODEL_STATE_INVALID
+        # The frozen check sees the sensor as long as nothing else is wrong with it, so that
+        # it can also tell when the sensor moves again.
+        self._raw_measured_K = self._measurement_K(t_ns, faults)
+        if self._frozen.frozen(t_ns):
+            faults |= FaultFlag.COOLANT_SENSOR_FAULT
+        if self._combination.active:
+            faults |= FaultFlag.INPUT_COMBINATION_IMPLAUSIBLE
+        for hold, bit in (
+            (self._overrun, FaultFlag.LOOP_OVERRUN),
+            (self._model_invalid, FaultFlag.MODEL_STATE_INVALID),
+            (self._restored, FaultFlag.RESTORED_STATE_UNTRUSTED),
+        ):
+            if hold.active(t_ns):
+                faults |= bit
+        if self._divergence:
+            faults |= FaultFlag.MODEL_DIVERGENCE
 
         inputs, substituted = self._inputs(t_ns, faults)
         start_model = False
@@ -305,38 +355,111 @@ class Supervisor:
             window_over = t_ns - self._start_ns >= self.startup_window_ns
             if (all_seen and not faults) or window_over:
                 self._initialised = start_model = True
+        measured = self._measurement_K(t_ns, faults)
+        verdict = self._verdict(
+            TickVerdict(
+                t_ns=t_ns,
+                mode=ServiceMode.INIT,
+                faults=faults,
+                qualifiers=Qualifiers.all(Qualifier.NOT_AVAILABLE),
+                inputs=inputs,
+                substituted=substituted,
+                initial_temp_K=measured if measured is not None else self._held_ambient_K(t_ns),
+                start_model=start_model,
+                timed_out=tuple(timed_out),
+                measurement_K=measured,
+            ),
+            substituted=bool(substituted),
+        )
+        self._last = verdict
+        return verdict
+
+    def on_model(self, t_ns: int, check: ModelCheck) -> TickVerdict:
+        """After the model step of this tick: model faults, re-initialisation, final verdict."""
+        tick = self._last
+        if tick is None or tick.t_ns != t_ns:
+            tick = self.on_tick(t_ns)
+        raw = self._raw_measured_K
+        flowing = check.coolant_flowing and tick.mode is not ServiceMode.INIT
+        if raw is not None:
+            self._frozen.update(t_ns, raw, check.temp_engine_out_model_K, flowing)
+        measured = tick.measurement_K
+        status = self._monitor.update(t_ns, check, measured)
+        self._divergence = status.divergence_active
+        faults = tick.faults
+        reinit_K: float | None = None
+        if status.invalid:
+            self._model_invalid.trigger(t_ns)
+            faults |= FaultFlag.MODEL_STATE_INVALID
+            reinit_K = tick.initial_temp_K
+        elif status.diverged and measured is not None:
+            reinit_K = measured
+        if status.divergence_active:
+            faults |= FaultFlag.MODEL_DIVERGENCE
+        if self._frozen.frozen(t_ns):
+            faults |= FaultFlag.COOLANT_SENSOR_FAULT
+            measured = None
+        verdict = self._verdict(
+            replace(
+                tick,
+                faults=faults,
+                reinit_K=reinit_K,
+                measurement_K=measured if reinit_K is None else None,
+                reason=status.reason,
+            ),
+            substituted=bool(tick.substituted),
+        )
+        self._last = verdict
+        return verdict
+
+    def summary(self, t_ns: int | None = None) -> dict[str, object]:
+        """Counts and durations per fault and mode (see :class:`FaultStatistics`)."""
+        if self._last is not None:
+            self.statistics.record(self._last.t_ns, self._last.faults, self._last.mode)
+        return self.statistics.summary(t_ns)
+
+    def _verdict(self, v: TickVerdict, substituted: bool) -> TickVerdict:
+        faults = v.faults
         if not self._initialised:
             target = ServiceMode.INIT
-        elif faults & (ENGINE_FAULTS | FaultFlag.MODEL_STATE_INVALID):
+        elif faults & _FALLBACK_FAULTS:
             target = ServiceMode.FALLBACK
         elif faults or substituted:
             target = ServiceMode.DEGRADED
         else:
             target = ServiceMode.NORMAL
-        mode = self._mode.update(target, t_ns)
-        return TickVerdict(
-            t_ns=t_ns,
+        mode = self._mode.update(target, v.t_ns) if self._initialised else target
+        base = _QUALIFIER_OF_MODE[mode]
+        coolant_q = base
+        if mode is not ServiceMode.INIT and faults & (
+            COOLANT_SENSOR_FAULTS | FaultFlag.MODEL_DIVERGENCE
+        ):
+            coolant_q = Qualifier.SUBSTITUTE
+        margin = self.params.fallback_valve_bridge_margin_K if mode is ServiceMode.FALLBACK else 0.0
+        return replace(
+            v,
             mode=mode,
-            faults=faults,
-            qualifiers=Qualifiers.all(_QUALIFIER_OF_MODE[mode]),
-            inputs=inputs,
-            substituted=substituted,
-            initial_temp_K=self._initial_temp_K(t_ns, faults),
-            start_model=start_model,
-            timed_out=tuple(timed_out),
+            qualifiers=Qualifiers(base, base, max(base, coolant_q)),
+            valve_bridge_margin_K=margin,
         )
 
-    def _usable(self, name: str, faults: FaultFlag, blocking: FaultFlag) -> bool:
+    def _usable(self, name: str, t_ns: int, faults: FaultFlag, blocking: FaultFlag) -> bool:
         s = self._signals[name]
-        return s.good_ns is not None and not s.implausible and not faults & blocking
+        return s.good_ns is not None and not s.faulty(t_ns) and not faults & blocking
+
+    def _measurement_K(self, t_ns: int, faults: FaultFlag) -> float | None:
+        s = self._signals["temp_coolant_engine_out_K"]
+        if self._usable("temp_coolant_engine_out_K", t_ns, faults, COOLANT_SENSOR_FAULTS):
+            return float(s.value) if is_number(s.value) else None
+        return None
 
     def _inputs(self, t_ns: int, faults: FaultFlag) -> tuple[dict[str, SiValue], tuple[str, ...]]:
         p = self.params
         sig = self._signals
         substituted: list[str] = []
         inputs: dict[str, SiValue] = {}
-        if self._usable("engine_speed_rad_s", faults, ENGINE_FAULTS) and self._usable(
-            "bmep_Pa", faults, ENGINE_FAULTS
+        if self._usable("engine_speed_rad_s", t_ns, faults, ENGINE_FAULTS) and self._usable(
+            "bmep_Pa", t_ns, faults, ENGINE_FAULTS
         ):
             inputs["engine_speed_rad_s"] = sig["engine_speed_rad_s"].value
             inputs["bmep_Pa"] = sig["bmep_Pa"].value
@@ -347,21 +470,19 @@ class Supervisor:
             inputs["bmep_Pa"] = p.fallback_bmep_Pa
             inputs["engine_running"] = True
             substituted += ["engine_speed_rad_s", "bmep_Pa", "engine_running"]
-        if self._usable("vehicle_speed_m_s", faults, _VEHICLE_SPEED_FAULTS):
+        if self._usable("vehicle_speed_m_s", t_ns, faults, VEHICLE_SPEED_FAULTS):
             inputs["vehicle_speed_m_s"] = sig["vehicle_speed_m_s"].value
         else:
             inputs["vehicle_speed_m_s"] = 0.0
             substituted.append("vehicle_speed_m_s")
-        ambient = sig["temp_ambient_K"]
-        if self._usable("temp_ambient_K", faults, _AMBIENT_FAULTS):
-            inputs["temp_ambient_K"] = ambient.value
+        if self._usable("temp_ambient_K", t_ns, faults, AMBIENT_FAULTS):
+            inputs["temp_ambient_K"] = sig["temp_ambient_K"].value
         else:
             inputs["temp_ambient_K"] = self._held_ambient_K(t_ns)
             substituted.append("temp_ambient_K")
         for name, substitute in (("coolant_pump_duty", None), ("fan_duty", 0.0)):
-            s = sig[name]
-            if s.good_ns is not None and not s.implausible and not faults & _COOLANT_DATA_FAULTS:
-                inputs[name] = s.value
+            if self._usable(name, t_ns, faults, COOLANT_DATA_FAULTS):
+                inputs[name] = sig[name].value
             else:
                 inputs[name] = substitute
                 substituted.append(name)
@@ -370,18 +491,6 @@ class Supervisor:
     def _held_ambient_K(self, t_ns: int) -> float:
         s = self._signals["temp_ambient_K"]
         hold_ns = round(self.params.ambient_hold_s * _NS)
-        if s.good_ns is not None and _is_number(s.value) and t_ns - s.good_ns <= hold_ns:
+        if s.good_ns is not None and is_number(s.value) and t_ns - s.good_ns <= hold_ns:
             return float(s.value)
         return self.params.conservative_ambient_K
-
-    def _initial_temp_K(self, t_ns: int, faults: FaultFlag) -> float:
-        coolant = self._signals["temp_coolant_engine_out_K"]
-        if self._usable("temp_coolant_engine_out_K", faults, _COOLANT_SENSOR_FAULTS) and _is_number(
-            coolant.value
-        ):
-            return float(coolant.value)
-        return self._held_ambient_K(t_ns)
-
-
-def _is_number(value: SiValue) -> TypeGuard[float]:
-    return isinstance(value, int | float) and not isinstance(value, bool)
