@@ -1,0 +1,208 @@
+"""State correction: a Kalman filter on the linearised network, fed by the coolant sensor.
+
+The model predicts; while the physical engine-out coolant sensor is plausible, the filter
+corrects every node from the one measured node, so that the unmeasured virtual temperatures
+(the stagnant head-jacket coolant, the valve bridge) benefit from what the sensor sees. While
+the sensor is not plausible (``measured_K=None``) the model runs open loop and the covariance
+grows.
+
+The filter state is the 12 node temperatures plus, optionally, one heat-input bias ``theta``
+(the relative error of the wall heat from the maps, a random walk): a model whose combustion
+heat is off by 20 % is then corrected for good, not only nudged back after each transient.
+``theta`` acts on the wall-heat nodes as the extra heat ``theta * wall_heat_W`` split like the
+wall heat.
+
+Linearisation: the transition matrix ``F = d x1 / d x0`` comes from :meth:`Model.step` by
+finite differences (12 extra steps), refreshed every ``relinearise_s`` or at once when the
+operating regime changes (engine on/off, coolant flow starting or stopping). Between refreshes
+each tick costs one covariance propagation and one scalar update (see ``vtms-ecu bench
+observer`` for the cost). Pure numpy: no clock, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from vtms_ecu.model.linalg import FloatArray
+from vtms_ecu.model.network import Inputs, Model, State, StepInfo
+from vtms_ecu.model.params import ENGINE_OUTLET, N_NODES, NODE_INDEX, RADIATOR, SOLIDS
+
+__all__ = ["Observer", "ObserverParams", "ObserverStep", "reinitialise"]
+
+SOLIDS_INDEX = tuple(NODE_INDEX[name] for name in SOLIDS)
+
+
+@dataclass(frozen=True)
+class ObserverParams:
+    """Noise model and update rates of the filter (defaults tuned on the reference vehicle)."""
+
+    measured_node: int = ENGINE_OUTLET
+    # Model error growth per node [K per sqrt(s)]: the metal near the gas carries the heat-map
+    # error, the coolant the flow and radiator errors.
+    process_std_metal_K: float = 0.05
+    process_std_coolant_K: float = 0.02
+    measurement_std_K: float = 0.5  # sensor accuracy and 0.1 K bus resolution
+    initial_std_K: float = 3.0  # a state started from the sensor: the metal may be that far off
+    max_std_K: float = 40.0  # the covariance stops growing in long open-loop phases
+    estimate_heat_bias: bool = True
+    heat_bias_std_per_sqrt_s: float = 0.003  # the wall-heat error drifts slowly
+    heat_bias_limit: float = 0.5  # |theta| <= 50 %
+    innovation_gate_sigma: float = 5.0  # larger innovations are not used (supervision judges)
+    relinearise_s: float = 5.0  # plus at once when the engine or the coolant flow starts/stops
+    fd_delta_K: float = 0.05
+
+
+class ObserverStep(NamedTuple):
+    """One observed step: the corrected state and what the filter did."""
+
+    state: State
+    info: StepInfo
+    predicted_K: float  # the measured node as predicted by the model, before correction
+    innovation_K: float  # measured - predicted; NaN when open loop
+    corrected: bool
+    correction_J: float  # heat the correction put into the network (state change times C)
+    heat_bias: float  # the estimated relative wall-heat error
+
+
+class Observer:
+    """A Kalman filter around :meth:`Model.step`; call :meth:`step` once per tick."""
+
+    def __init__(self, model: Model, params: ObserverParams | None = None) -> None:
+        self.model = model
+        self.params = p = params or ObserverParams()
+        n = N_NODES + (1 if p.estimate_heat_bias else 0)
+        self._n = n
+        q = np.full(N_NODES, p.process_std_coolant_K**2)
+        q[list(SOLIDS_INDEX)] = p.process_std_metal_K**2
+        q_full = np.zeros(n)
+        q_full[:N_NODES] = q
+        if p.estimate_heat_bias:
+            q_full[N_NODES] = p.heat_bias_std_per_sqrt_s**2
+        self._q_rate = q_full  # variance per second
+        self._capacity = np.array(model.params.capacity_J_per_K, dtype=np.float64)
+        split = np.zeros(N_NODES)
+        for node, share in model.params.heat_input.split:
+            split[node] += share
+        self._split_per_C = split / self._capacity  # K per J into each wall-heat node
+        self._h = np.zeros(n)
+        self._h[p.measured_node] = 1.0
+        self.theta = 0.0
+        self._p: FloatArray = np.eye(n)
+        self._f: FloatArray | None = None
+        self._f_age_s = math.inf
+        self._regime: tuple[bool, bool] | None = None
+        self.updates = 0
+        self.rejected = 0
+        self.linearisations = 0
+        self.reset()
+
+    def reset(self, keep_heat_bias: bool = False) -> None:
+        """Forget the covariance (after a re-initialisation): the state is uncertain again."""
+        p = self.params
+        diag = np.full(self._n, p.initial_std_K**2)
+        diag[RADIATOR] = (2.0 * p.initial_std_K) ** 2  # the radiator is far from the sensor
+        if p.estimate_heat_bias:
+            diag[N_NODES] = 0.1**2
+            if not keep_heat_bias:
+                self.theta = 0.0
+        self._p = np.diag(diag)
+        self._f = None
+
+    @property
+    def std_K(self) -> FloatArray:
+        """Standard deviation of each node temperature as the filter sees it."""
+        return np.sqrt(np.diag(self._p)[:N_NODES])
+
+    def step(
+        self, state: State, inputs: Inputs, dt_s: float, measured_K: float | None
+    ) -> ObserverStep:
+        """Predict with the model, then correct with ``measured_K`` if given and consistent."""
+        p = self.params
+        new, info = self.model.step(state, inputs, dt_s)
+        x1 = new.x.copy()
+        n = N_NODES
+        bias = p.estimate_heat_bias
+        if bias:
+            bias_dx = (dt_s * info.wall_heat_W) * self._split_per_C
+            if self.theta != 0.0:
+                x1[:n] += self.theta * bias_dx
+        regime = (bool(inputs.engine_running), info.mdot_coolant_kg_s > 1e-4)
+        self._f_age_s += dt_s
+        if self._f is None or regime != self._regime or self._f_age_s >= p.relinearise_s:
+            self._f = self._jacobian(state, inputs, dt_s, new)
+            self._regime = regime
+            self._f_age_s = 0.0
+        f = self._f
+        if bias:
+            f[:n, n] = bias_dx  # d x1 / d theta at the current wall heat
+        cov = f @ self._p @ f.T
+        cov.flat[:: self._n + 1] += self._q_rate * dt_s
+        m = p.measured_node
+        predicted = float(x1[m])
+        innovation = math.nan
+        corrected = False
+        correction_J = 0.0
+        if measured_K is not None and math.isfinite(measured_K):
+            innovation = measured_K - predicted
+            h_p = cov[m].copy()  # H P (H selects one row)
+            s = float(h_p[m]) + p.measurement_std_K**2
+            if innovation * innovation <= p.innovation_gate_sigma**2 * s:
+                gain = h_p / s
+                dx = gain * innovation
+                x1[:n] += dx[:n]
+                correction_J = float(self._capacity @ dx[:n])
+                if bias:
+                    lim = p.heat_bias_limit
+                    self.theta = min(max(self.theta + float(dx[n]), -lim), lim)
+                cov -= gain[:, None] * h_p[None, :]
+                corrected = True
+                self.updates += 1
+            else:
+                self.rejected += 1
+        if not corrected or self.updates % 64 == 0:
+            cov = 0.5 * (cov + cov.T)  # round-off keeps it symmetric only so long
+            var = cov.diagonal()
+            cap = p.max_std_K**2
+            if var[:n].max() > cap:
+                scale = np.sqrt(np.minimum(cap / np.maximum(var, 1e-300), 1.0))
+                cov = cov * np.outer(scale, scale)
+        self._p = cov
+        out = State(x1, new.pellet_K, new.opening, new.fan_on)
+        return ObserverStep(out, info, predicted, innovation, corrected, correction_J, self.theta)
+
+    def _jacobian(self, state: State, inputs: Inputs, dt_s: float, base: State) -> FloatArray:
+        """d x1 / d x0 of the node temperatures by forward differences of Model.step."""
+        d = self.params.fd_delta_K
+        f = np.eye(self._n)
+        x0 = state.x
+        for j in range(N_NODES):
+            x = x0.copy()
+            x[j] += d
+            moved, _ = self.model.step(
+                State(x, state.pellet_K, state.opening, state.fan_on), inputs, dt_s
+            )
+            f[:N_NODES, j] = (moved.x[:N_NODES] - base.x[:N_NODES]) / d
+        self.linearisations += 1
+        return f
+
+
+def reinitialise(state: State | None, temp_K: float) -> State:
+    """A state re-initialised from a trusted coolant temperature ``temp_K``.
+
+    A finite state keeps its shape: every engine node (metal, coolant, oil) moves by the
+    measured node's error, so the metal stays hotter than the coolant by what the model knew;
+    the radiator keeps its own temperature. Otherwise every node starts at ``temp_K``.
+    """
+    if state is None or not np.all(np.isfinite(state.x)):
+        return State.uniform(temp_K)
+    temps = state.temps_K.copy()
+    delta = temp_K - float(temps[ENGINE_OUTLET])
+    engine = np.ones(N_NODES, dtype=bool)
+    engine[RADIATOR] = False
+    temps[engine] += delta
+    pellet = state.pellet_K + delta if math.isfinite(state.pellet_K) else temp_K
+    return State.from_temps(temps, pellet, state.opening, state.fan_on)
