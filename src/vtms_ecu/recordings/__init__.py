@@ -1,0 +1,65 @@
+"""Measured recordings and CAN logs: import presets, the log-format registry, frame synthesis.
+
+* :func:`read_recording` (``tables``): a measured table -> a DataFrame in the generic columns;
+* :func:`table_frames` (``frames``): that DataFrame -> the DBC input frames with E2E;
+* :func:`read_frames` / :func:`write_log` (``logformats``): CAN logs by suffix, tolerant;
+* :func:`import_recording`: the three together, what ``vtms-ecu import`` runs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from .frames import Frame, table_frames
+from .logformats import LOG_FORMATS, ReadStats, log_format, read_frames, write_log
+from .tables import GENERIC_COLUMNS, OPTIONAL_COLUMNS, PRESETS, read_recording
+
+__all__ = [
+    "GENERIC_COLUMNS",
+    "LOG_FORMATS",
+    "OPTIONAL_COLUMNS",
+    "PRESETS",
+    "Frame",
+    "ImportSummary",
+    "ReadStats",
+    "import_recording",
+    "log_format",
+    "read_frames",
+    "read_recording",
+    "table_frames",
+    "write_log",
+]
+
+
+@dataclass(frozen=True)
+class ImportSummary:
+    rows: int
+    duration_s: float
+    frames: int
+    messages: tuple[str, ...]
+    out: Path
+
+
+def import_recording(
+    table: str | Path,
+    preset: str,
+    out: str | Path,
+    vehicle: object = None,
+    db: object = None,
+    **options: float,
+) -> ImportSummary:
+    """Read ``table`` with ``preset``, synthesise the input frames, write the log ``out``."""
+    from vtms_ecu.canio.dbc import load_database
+    from vtms_ecu.vehicle import Vehicle
+
+    out_path = Path(out)
+    log_format(out_path)  # an unknown suffix fails before the work
+    veh = vehicle if isinstance(vehicle, Vehicle) else None
+    df = read_recording(table, preset, veh, **options)
+    database = db if db is not None else load_database()
+    frames = table_frames(df, database)  # type: ignore[arg-type]
+    write_log(out_path, frames)
+    ids = {f.arbitration_id for f in frames}
+    names = tuple(m.name for m in database.messages if m.frame_id in ids)  # type: ignore[attr-defined]
+    return ImportSummary(len(df), float(df["time_s"].iloc[-1]), len(frames), names, out_path)

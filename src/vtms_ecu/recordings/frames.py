@@ -1,0 +1,98 @@
+"""A table in the generic column form -> the input frames of the DBC, at their cycle times.
+
+Each input message is sampled on its own grid (``GenMsgCycleTime``: EngineData 20 ms, VehicleData
+and CoolantData 100 ms) from the first to the last row of the table: continuous signals are
+interpolated linearly between rows, ``engine_running`` is held from the last row. Values are
+clipped to the DBC range, then encoded strictly by :class:`~vtms_ecu.canio.codec.FrameEncoder`,
+which sets the E2E counter and CRC. CoolantData is only sent when the table has a measured
+coolant temperature (without it the service sees the sensor as missing, as on a car without it);
+a missing pump duty is sent as ``MechanicalPump``, a missing fan duty as 0 %.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import pandas as pd
+from cantools.database import Database
+
+from vtms_ecu.canio.codec import make_encoder
+from vtms_ecu.canio.dbc import COOLANT_PUMP_MECHANICAL, INPUT_MESSAGES
+from vtms_ecu.errors import DataError
+
+__all__ = ["Frame", "table_frames"]
+
+NS_PER_S = 1_000_000_000
+
+
+class Frame(NamedTuple):
+    """One CAN frame of a log: time in integer nanoseconds, classic or extended ID."""
+
+    t_ns: int
+    arbitration_id: int
+    data: bytes
+    is_extended: bool = False
+    channel: int | str | None = None
+
+
+# DBC signal -> (generic column, how to fill it when the column is absent)
+_SOURCES: dict[str, tuple[str, float | None]] = {
+    "EngineSpeed": ("engine_speed_rpm", None),
+    "BMEP": ("bmep_bar", None),
+    "EngineRunning": ("engine_running", None),
+    "VehicleSpeed": ("vehicle_speed_kmh", None),
+    "AmbientTemp": ("ambient_temp_degC", None),
+    "CoolantTempEngineOut": ("coolant_engine_out_degC", None),
+    "CoolantPumpDuty": ("coolant_pump_duty_pct", COOLANT_PUMP_MECHANICAL),
+    "FanDuty": ("fan_duty_pct", 0.0),
+}
+_HELD = frozenset({"EngineRunning"})
+
+
+def _sample(table: pd.DataFrame, column: str, t_s: np.ndarray, held: bool) -> np.ndarray:
+    x = table["time_s"].to_numpy(float)
+    y = table[column].to_numpy(float)
+    ok = np.isfinite(y)
+    x, y = x[ok], y[ok]
+    if len(y) == 0:
+        raise DataError(f"column {column} has no values")
+    if held:
+        idx = np.clip(np.searchsorted(x, t_s, side="right") - 1, 0, len(y) - 1)
+        return y[idx]
+    return np.interp(t_s, x, y)
+
+
+def table_frames(table: pd.DataFrame, db: Database, start_ns: int = 0) -> list[Frame]:
+    """All input frames for ``table`` (generic column form), sorted by time (stable by ID)."""
+    t_end_s = float(table["time_s"].iloc[-1])
+    frames: list[Frame] = []
+    for name in INPUT_MESSAGES:
+        message = db.get_message_by_name(name)
+        if name == "CoolantData" and "coolant_engine_out_degC" not in table.columns:
+            continue
+        period_ns = round(message.cycle_time * 1e6)
+        k = np.arange(int(t_end_s * NS_PER_S) // period_ns + 1, dtype=np.int64)
+        t_ns = k * period_ns
+        t_s = t_ns / NS_PER_S
+        encoder = make_encoder(db, name)
+        columns: dict[str, np.ndarray] = {}
+        for signal_name in encoder.signal_names:
+            column, default = _SOURCES[signal_name]
+            signal = message.get_signal_by_name(signal_name)
+            if column in table.columns:
+                values = _sample(table, column, t_s, signal_name in _HELD)
+                values = np.clip(values, signal.minimum, signal.maximum)
+            elif default is not None:
+                values = np.full(len(t_s), default)
+            else:
+                raise DataError(f"the table has no column {column} for {name}.{signal_name}")
+            columns[signal_name] = values
+        names = list(columns)
+        matrix = np.column_stack([columns[n] for n in names]).tolist()
+        frame_id = encoder.frame_id
+        for t, row in zip(t_ns.tolist(), matrix, strict=True):
+            data = encoder.encode(dict(zip(names, row, strict=True)))
+            frames.append(Frame(start_ns + t, frame_id, data))
+    frames.sort(key=lambda f: f.t_ns)
+    return frames

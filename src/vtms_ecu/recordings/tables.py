@@ -1,0 +1,238 @@
+"""Measured tables -> one DataFrame in the generic column form, whatever the source looked like.
+
+The generic form (the columns of the ``generic`` preset, units in the names):
+
+========================== =========================================================
+``time_s``                 seconds from the first row, increasing
+``engine_speed_rpm``       crankshaft speed
+``bmep_bar``               brake mean effective pressure (estimated by the OBD presets)
+``vehicle_speed_kmh``      vehicle speed
+``ambient_temp_degC``      ambient air temperature
+``engine_running``         1 while the engine runs, else 0
+``coolant_pump_duty_pct``  electric pump duty 0..100 (optional; absent: mechanical pump)
+``fan_duty_pct``           radiator fan duty 0..100 (optional; absent: 0)
+``coolant_engine_out_degC`` measured coolant temperature at the engine outlet (optional)
+========================== =========================================================
+
+A preset is a function ``(path, vehicle, options) -> DataFrame`` in :data:`PRESETS`. Column names
+are matched after normalisation (case, spaces, units in brackets or parentheses, mis-decoded
+degree signs are ignored) against a list of spellings that includes the misspellings found in
+real files. A missing column is a :class:`~vtms_ecu.errors.DataError` naming it and the file.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from vtms_ecu.errors import DataError
+from vtms_ecu.vehicle import Vehicle
+
+from .airflow import air_flow_from_load, bmep_from_air_flow
+
+__all__ = ["GENERIC_COLUMNS", "OPTIONAL_COLUMNS", "PRESETS", "read_recording"]
+
+GENERIC_COLUMNS = (
+    "time_s",
+    "engine_speed_rpm",
+    "bmep_bar",
+    "vehicle_speed_kmh",
+    "ambient_temp_degC",
+)
+OPTIONAL_COLUMNS = (
+    "engine_running",
+    "coolant_pump_duty_pct",
+    "fan_duty_pct",
+    "coolant_engine_out_degC",
+)
+#: Below this engine speed the engine counts as stopped (starter speeds are ~200-300 rpm).
+RUNNING_MIN_RPM = 400.0
+#: carobd has no ambient sensor; its README gives 25-30 degC for the drives.
+CAROBD_AMBIENT_DEGC = 27.0
+
+RPM_TO_RAD_S = np.pi / 30
+
+
+def _norm(name: str) -> str:
+    name = re.sub(r"[\[(].*?[\])]", "", str(name))  # units in brackets or parentheses
+    return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
+
+
+def _read_csv(path: Path) -> pd.DataFrame:
+    try:
+        # index_col=False: a trailing comma on every row must not turn column 0 into the index.
+        df = pd.read_csv(
+            path,
+            skipinitialspace=True,
+            index_col=False,
+            encoding="utf-8",
+            encoding_errors="replace",
+        )
+    except FileNotFoundError:
+        raise DataError(f"{path}: no such file") from None
+    except (OSError, ValueError, pd.errors.ParserError) as exc:
+        raise DataError(f"{path}: not a readable CSV table ({exc})") from exc
+    df = df.loc[:, [c for c in df.columns if not str(c).startswith("Unnamed")]]
+    if df.empty:
+        raise DataError(f"{path}: the table has no rows")
+    return df
+
+
+def _pick(
+    df: pd.DataFrame, path: Path, wanted: Mapping[str, tuple[str, ...]], optional: tuple[str, ...]
+) -> pd.DataFrame:
+    """Columns renamed to the keys of ``wanted``, numeric; DataError naming what is missing."""
+    by_norm = {_norm(c): c for c in df.columns}
+    out: dict[str, pd.Series] = {}
+    missing = []
+    for key, spellings in wanted.items():
+        found = next((by_norm[s] for s in spellings if s in by_norm), None)
+        if found is None:
+            if key not in optional:
+                missing.append(f"{key} (header {' or '.join(repr(s) for s in spellings)})")
+            continue
+        col = df[found]
+        if key != "clock":
+            col = pd.to_numeric(col.astype(str).str.strip().replace("", "nan"), errors="coerce")
+        out[key] = col
+    if missing:
+        raise DataError(
+            f"{path}: missing column(s) {', '.join(missing)}; columns found: {list(df.columns)}"
+        )
+    return pd.DataFrame(out)
+
+
+def _finish(df: pd.DataFrame, path: Path) -> pd.DataFrame:
+    """Forward-fill sparse rows, drop the rows before every column has a value, sort by time."""
+    df = df.ffill()
+    required = [c for c in GENERIC_COLUMNS if c in df.columns]
+    df = df.dropna(subset=required).reset_index(drop=True)
+    if len(df) < 2:
+        raise DataError(f"{path}: fewer than two rows with all of {required}")
+    df = df.sort_values("time_s", kind="stable").drop_duplicates("time_s", keep="last")
+    df["time_s"] = df["time_s"] - df["time_s"].iloc[0]
+    if "engine_running" not in df.columns:
+        df["engine_running"] = (df["engine_speed_rpm"] >= RUNNING_MIN_RPM).astype(float)
+    cols = [c for c in (*GENERIC_COLUMNS, *OPTIONAL_COLUMNS) if c in df.columns]
+    return df.loc[:, cols].reset_index(drop=True)
+
+
+def _generic(path: Path, vehicle: Vehicle | None, options: Mapping[str, float]) -> pd.DataFrame:
+    wanted = {name: (name.lower(),) for name in (*GENERIC_COLUMNS, *OPTIONAL_COLUMNS)}
+    return _finish(_pick(_read_csv(path), path, wanted, OPTIONAL_COLUMNS), path)
+
+
+def _bmep_bar(
+    mdot_air_kg_s: np.ndarray, rpm: np.ndarray, vehicle: Vehicle, options: Mapping[str, float]
+) -> np.ndarray:
+    lam = options.get("excess_air_ratio")
+    bmep_Pa = bmep_from_air_flow(mdot_air_kg_s, rpm * RPM_TO_RAD_S, vehicle, lam)
+    bmep_Pa = np.where(rpm >= RUNNING_MIN_RPM, bmep_Pa, 0.0)
+    return bmep_Pa / 1e5
+
+
+def _need_vehicle(vehicle: Vehicle | None, preset: str) -> Vehicle:
+    if vehicle is None:
+        raise DataError(f"preset {preset} needs a vehicle file to estimate BMEP from air flow")
+    return vehicle
+
+
+def _carobd(path: Path, vehicle: Vehicle | None, options: Mapping[str, float]) -> pd.DataFrame:
+    """carOBD (Toyota Etios, ~1 Hz): run time in s, calculated load, no ambient sensor.
+
+    Several rows share one run-time stamp (1-2 s resolution): the last row of a stamp is kept.
+    Ambient is ``options['ambient_degC']`` (default 27 degC, the data set's stated range).
+    """
+    v = _need_vehicle(vehicle, "carobd")
+    wanted = {
+        "time_s": ("engine_run_tine", "engine_run_time", "run_time"),
+        "engine_speed_rpm": ("engine_rpm",),
+        "vehicle_speed_kmh": ("vehicle_speed",),
+        "load_pct": ("engine_load", "calculated_engine_load"),
+        "coolant_engine_out_degC": ("coolant_temperature", "engine_coolant_temperature"),
+    }
+    df = _pick(_read_csv(path), path, wanted, ("coolant_engine_out_degC",))
+    df = df.ffill().dropna(subset=["time_s", "engine_speed_rpm", "load_pct"])
+    df = df.drop_duplicates("time_s", keep="last")
+    rpm = df["engine_speed_rpm"].to_numpy(float)
+    mdot = air_flow_from_load(df["load_pct"].to_numpy(float) / 100, rpm * RPM_TO_RAD_S, v)
+    df["bmep_bar"] = _bmep_bar(mdot, rpm, v, options)
+    df["ambient_temp_degC"] = float(options.get("ambient_degC", CAROBD_AMBIENT_DEGC))
+    return _finish(df, path)
+
+
+def _clock_to_s(clock: pd.Series, path: Path) -> pd.Series:
+    parts = clock.astype(str).str.strip().str.extract(r"^(\d{1,2}):(\d{2}):(\d{2}(?:\.\d*)?)$")
+    if parts.isna().any(axis=None):
+        bad = clock[parts.isna().any(axis=1)].iloc[0]
+        raise DataError(f"{path}: time {bad!r} is not HH:MM:SS.fff")
+    s = parts[0].astype(float) * 3600 + parts[1].astype(float) * 60 + parts[2].astype(float)
+    # A drive past midnight: the clock wraps; unwrap by whole days.
+    wraps = (s.diff() < -12 * 3600).cumsum()
+    return s + wraps * 86400.0
+
+
+def _kit_seat_leon(
+    path: Path, vehicle: Vehicle | None, options: Mapping[str, float]
+) -> pd.DataFrame:
+    """KIT Seat Leon (diesel, one freshly polled PID per row): clock time, mass air flow.
+
+    Fuel is cut (motoring BMEP) while the accelerator pedal is at its released minimum with the
+    engine above 1.3 x its lowest running speed in the file (overrun).
+    """
+    v = _need_vehicle(vehicle, "kit-seat-leon")
+    wanted = {
+        "clock": ("time",),
+        "engine_speed_rpm": ("engine_rpm",),
+        "vehicle_speed_kmh": ("vehicle_speed_sensor", "vehicle_speed"),
+        "maf_g_s": ("air_flow_rate_from_mass_flow_sensor", "mass_air_flow"),
+        "ambient_temp_degC": ("ambient_air_temperature",),
+        "coolant_engine_out_degC": ("engine_coolant_temperature",),
+        "pedal_pct": ("accelerator_pedal_position_d",),
+    }
+    df = _pick(_read_csv(path), path, wanted, ("coolant_engine_out_degC", "pedal_pct"))
+    df["time_s"] = _clock_to_s(df.pop("clock"), path)
+    df = df.ffill().dropna(subset=["engine_speed_rpm", "maf_g_s"])
+    rpm = df["engine_speed_rpm"].to_numpy(float)
+    bmep = _bmep_bar(df["maf_g_s"].to_numpy(float) / 1e3, rpm, v, options)
+    if "pedal_pct" in df.columns and df["pedal_pct"].notna().any():
+        running = rpm >= RUNNING_MIN_RPM
+        idle_rpm = np.percentile(rpm[running], 5) if running.any() else 0.0
+        released = df["pedal_pct"].to_numpy(float) <= np.nanmin(df["pedal_pct"]) + 0.5
+        overrun = released & (rpm > 1.3 * idle_rpm) & running
+        bmep = np.where(overrun, v.thermal.heat_input.motoring_bmep_Pa / 1e5, bmep)
+    df["bmep_bar"] = bmep
+    return _finish(df, path)
+
+
+Preset = Callable[[Path, "Vehicle | None", Mapping[str, float]], pd.DataFrame]
+
+#: Preset name -> reader; the CLI's --preset choices.
+PRESETS: dict[str, Preset] = {
+    "generic": _generic,
+    "carobd": _carobd,
+    "kit-seat-leon": _kit_seat_leon,
+}
+
+
+def read_recording(
+    path: str | Path,
+    preset: str = "generic",
+    vehicle: Vehicle | None = None,
+    **options: float,
+) -> pd.DataFrame:
+    """Read a measured table into the generic column form (see the module docstring).
+
+    ``vehicle`` is needed by the OBD presets (BMEP from air flow, :mod:`.airflow`). Options:
+    ``ambient_degC`` (carobd, default 27), ``excess_air_ratio`` (lambda; default 1 petrol,
+    2 diesel). Raises DataError for an unreadable file, missing columns or no usable rows.
+    """
+    try:
+        reader = PRESETS[preset]
+    except KeyError:
+        raise DataError(f"unknown preset {preset!r} (choose from {sorted(PRESETS)})") from None
+    return reader(Path(path), vehicle, options)
