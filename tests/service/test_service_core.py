@@ -128,11 +128,12 @@ def test_e2e_rejected_frames_are_not_used_and_counted(core, inputs, make_bad, st
 def test_one_lost_frame_is_tolerated_and_used(core, inputs) -> None:
     def one_lost(i: InputFrames) -> can.Message:
         i.frame("EngineData")  # counter 1 never arrives
-        return i.frame("EngineData", EngineSpeed=4000.0)
+        # A plausible change over 40 ms (the supervision rejects faster ones as implausible).
+        return i.frame("EngineData", EngineSpeed=2400.0)
 
     _good_then(core, inputs, one_lost)
     assert core.counters()["rx.EngineData.ok_some_lost"] == 1
-    assert core.status().inputs["engine_speed_rad_s"] == pytest.approx(4000 * RPM, abs=0.2)
+    assert core.status().inputs["engine_speed_rad_s"] == pytest.approx(2400 * RPM, abs=0.2)
 
 
 def test_e2e_fault_flag_after_repeated_rejections(core, inputs, db) -> None:
