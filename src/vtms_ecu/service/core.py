@@ -34,7 +34,9 @@ from vtms_ecu.canio.units import ZERO_DEGC_K, K_to_degc
 from vtms_ecu.config import ServiceConfig
 from vtms_ecu.errors import ConfigError
 from vtms_ecu.model.network import Inputs, Model, State
+from vtms_ecu.model.observer import Observer, reinitialise
 from vtms_ecu.model.params import ENGINE_OUTLET, HEAD_JACKET, N_NODES, OIL, VALVE_BRIDGE
+from vtms_ecu.supervision.model_monitor import ModelCheck
 from vtms_ecu.supervision.supervisor import (
     INPUT_SIGNALS,
     Qualifiers,
@@ -69,6 +71,7 @@ OUTPUT_NODES: dict[str, tuple[int, str]] = {
 #: Bounds of every node of a sane model state [K]: far beyond any engine, short of nonsense.
 STATE_BOUNDS_K = (150.0, 2000.0)
 _LOOP_LAG_MAX_MS = 6553.5
+_INVALID = ModelCheck(math.nan, False, False, math.nan, math.nan)
 
 
 def supervision_params_for(vehicle: Vehicle) -> SupervisionParams:
@@ -146,6 +149,7 @@ class ServiceCore:
         self.period_ns = round(dt * _NS)
         self.dt_s = self.period_ns / _NS
         self._model = Model(vehicle.thermal)
+        self._observer = Observer(self._model)  # state correction from the coolant sensor
         self._decoder = InputDecoder(db)
         cycle_ns = {
             name: int(db.get_message_by_name(name).cycle_time) * 1_000_000
@@ -283,7 +287,7 @@ class ServiceCore:
         if verdict.start_model and self._state is None:
             self._start_model(verdict, t_ns)
         elif self._state is not None and last is not None and t_ns > last:
-            self._step((t_ns - last) / _NS, verdict, t_ns)
+            verdict = self._step((t_ns - last) / _NS, verdict, t_ns)
         self._last_tick_ns = t_ns
         self._verdict = verdict
         self._temps_K = self._published_temps(verdict)
@@ -293,39 +297,73 @@ class ServiceCore:
         self._count["model.start"] += 1
         restored, self._restored = self._restored, None
         self._state = restored if restored is not None else State.uniform(verdict.initial_temp_K)
+        self._observer.reset()
         _log.info(
             "model_started restored=%s initial_degC=%.1f",
             restored is not None,
             K_to_degc(float(self._state.temps_K[ENGINE_OUTLET])),
         )
 
-    def _step(self, dt_s: float, verdict: TickVerdict, t_ns: int) -> None:
+    def _step(self, dt_s: float, verdict: TickVerdict, t_ns: int) -> TickVerdict:
+        """Model step (corrected by the observer while the sensor is plausible), then the
+        model supervision; returns the verdict to publish."""
         inputs = Inputs(**verdict.inputs)  # type: ignore[arg-type]
         try:
-            state, _info = self._model.step(self._state, inputs, dt_s)  # type: ignore[arg-type]
+            observed = self._observer.step(
+                self._state,  # type: ignore[arg-type]
+                inputs,
+                dt_s,
+                verdict.measurement_K,
+            )
         except (ValueError, FloatingPointError, ArithmeticError) as exc:
             self._reinit(verdict, t_ns, f"step failed: {exc}")
-            return
+            return self._supervisor.on_model(t_ns, _INVALID)
         self._count["model.steps"] += 1
+        state, info = observed.state, observed.info
         temps = state.temps_K
         lo, hi = STATE_BOUNDS_K
         sane = bool(np.all(np.isfinite(temps))) and lo <= temps.min() and temps.max() <= hi
         if not sane or not all(a <= temps[node] <= b for node, a, b in self._published_bounds_K):
             self._reinit(verdict, t_ns, "state not finite or out of bounds")
-            return
+            return self._supervisor.on_model(t_ns, _INVALID)
+        final = self._supervisor.on_model(
+            t_ns,
+            ModelCheck.from_step(
+                temps,
+                observed.predicted_K,
+                info.mdot_coolant_kg_s,
+                info.heat_in_J,
+                info.rejected_J,
+                info.stored_J,
+            ),
+        )
+        if final.reinit_K is not None:
+            self._count["model.reinit"] += 1
+            self._limiter.log(
+                logging.WARNING, "model_reinit", t_ns, "model_reinit", reason=final.reason
+            )
+            if final.reinit_from_scratch:
+                state = State.uniform(final.reinit_K)
+            else:
+                state = reinitialise(state, final.reinit_K)
+            self._observer.reset(keep_heat_bias=not final.reinit_from_scratch)
         self._state = state
+        return final
 
     def _reinit(self, verdict: TickVerdict, t_ns: int, reason: str) -> None:
         self._count["model.reinit"] += 1
         self._supervisor.report_model_invalid(t_ns)
         self._state = State.uniform(verdict.initial_temp_K)
+        self._observer.reset()
         self._limiter.log(logging.ERROR, "model_reinit", t_ns, "model_reinit", reason=reason)
 
     def _published_temps(self, verdict: TickVerdict) -> dict[str, float]:
         if self._state is None:
             return {name: verdict.initial_temp_K for name in OUTPUT_NODES}
         temps = self._state.temps_K
-        return {name: float(temps[node]) for name, (node, _signal) in OUTPUT_NODES.items()}
+        out = {name: float(temps[node]) for name, (node, _signal) in OUTPUT_NODES.items()}
+        out["temp_valve_bridge_K"] += verdict.valve_bridge_margin_K  # in FALLBACK: errs hot
+        return out
 
     def _due_frames(self, t_ns: int, verdict: TickVerdict) -> list[can.Message]:
         frames: list[can.Message] = []
@@ -377,6 +415,19 @@ class ServiceCore:
         else:
             self._external_faults &= ~flag
 
+    def report_restored(self, trusted: bool, t_ns: int | None = None) -> None:
+        """Tell the supervision whether the restored state is trusted (untrusted: degraded)."""
+        self._supervisor.report_restored(t_ns, trusted)
+
+    def diagnostics(self) -> dict[str, object]:
+        """Counts and durations per fault and mode, for the log and replay results."""
+        return self._supervisor.summary(self._last_tick_ns)
+
+    def diagnostics_line(self) -> str:
+        """:meth:`diagnostics` as one log line."""
+        self._supervisor.summary(self._last_tick_ns)
+        return self._supervisor.statistics.log_line(self._last_tick_ns)
+
     def snapshot(self, t_ns: int | None = None) -> CoreSnapshot:
         """The state to persist (the model state as of the latest tick)."""
         return CoreSnapshot(
@@ -403,6 +454,7 @@ class ServiceCore:
             self._restored = state
         else:
             self._state = state
+            self._observer.reset()
 
     # ------------------------------------------------------------------ readers
     @property

@@ -117,8 +117,9 @@ class TickVerdict:
     ``start_model`` is True at the tick where INIT ends. ``measurement_K`` is the plausible
     coolant sensor value the observer may correct with (None: run open loop).
     ``reinit_K`` (from :meth:`Supervisor.on_model`) asks to re-initialise the model state from
-    that coolant temperature; ``valve_bridge_margin_K`` is added to the published valve bridge
-    (non-zero in FALLBACK: it errs hot).
+    that coolant temperature: every node at it if ``reinit_from_scratch`` (the state was
+    invalid), else the state shifted onto it (divergence). ``valve_bridge_margin_K`` is added
+    to the published valve bridge (non-zero in FALLBACK: it errs hot).
     """
 
     t_ns: int
@@ -132,6 +133,7 @@ class TickVerdict:
     timed_out: tuple[str, ...] = ()
     measurement_K: float | None = None
     reinit_K: float | None = None
+    reinit_from_scratch: bool = False
     valve_bridge_margin_K: float = 0.0
     reason: str = ""
 
@@ -209,6 +211,7 @@ class Supervisor:
     _monitor: ModelMonitor = field(init=False)
     _divergence: bool = field(init=False, default=False)
     _raw_measured_K: float | None = field(init=False, default=None)
+    _restored_pending: bool = field(init=False, default=False)
     _last: TickVerdict | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
@@ -296,22 +299,29 @@ class Supervisor:
         """The model state was not usable and has been re-initialised (also via on_model)."""
         self._model_invalid.trigger(t_ns)
 
-    def report_restored(self, t_ns: int, trusted: bool) -> None:
+    def report_restored(self, t_ns: int | None, trusted: bool) -> None:
         """The persistence restored a state (``trusted``) or rejected/distrusts it.
 
         An untrusted state (stale, wrong vehicle, failed checks) means the service started from
         the sensor instead: ``RestoredStateUntrusted`` and DEGRADED for
-        ``restored_untrusted_hold_s`` while the metal temperatures settle.
+        ``restored_untrusted_hold_s`` while the metal temperatures settle. ``t_ns`` None (before
+        the first tick): the hold starts at the first tick.
         """
         if trusted:
             self._restored.clear()
+            self._restored_pending = False
+        elif t_ns is None and self._start_ns is None:
+            self._restored_pending = True
         else:
-            self._restored.trigger(t_ns)
+            self._restored.trigger(t_ns if t_ns is not None else self._latest_ns())
 
     def on_tick(self, t_ns: int, deadline_missed: bool = False) -> TickVerdict:
         """The input faults, mode, qualifiers and model inputs at ``t_ns``."""
         if self._start_ns is None:
             self._start_ns = t_ns
+        if self._restored_pending:
+            self._restored_pending = False
+            self._restored.trigger(t_ns)
         if self._last is not None:
             self.statistics.record(self._last.t_ns, self._last.faults, self._last.mode)
         if deadline_missed:
@@ -404,6 +414,7 @@ class Supervisor:
                 tick,
                 faults=faults,
                 reinit_K=reinit_K,
+                reinit_from_scratch=status.invalid,
                 measurement_K=measured if reinit_K is None else None,
                 reason=status.reason,
             ),
@@ -411,6 +422,11 @@ class Supervisor:
         )
         self._last = verdict
         return verdict
+
+    def _latest_ns(self) -> int:
+        if self._last is not None:
+            return self._last.t_ns
+        return self._start_ns if self._start_ns is not None else 0
 
     def summary(self, t_ns: int | None = None) -> dict[str, object]:
         """Counts and durations per fault and mode (see :class:`FaultStatistics`)."""
