@@ -34,7 +34,9 @@ SENSOR_RESOLUTION_K = 0.1
 def perturbed(params: ThermalParams, seed: int = 7) -> ThermalParams:
     """The 'real engine': the nominal parameters off by a few to ten per cent."""
     rng = np.random.default_rng(seed)
-    capacity = tuple(c * f for c, f in zip(params.capacity_J_per_K, rng.uniform(0.92, 1.08, 12), strict=True))
+    capacity = tuple(
+        c * f for c, f in zip(params.capacity_J_per_K, rng.uniform(0.92, 1.08, 12), strict=True)
+    )
     convection = tuple(
         dataclasses.replace(link, ref_W_per_K=link.ref_W_per_K * float(rng.uniform(0.85, 1.15)))
         for link in params.convection

@@ -241,7 +241,11 @@ def test_insane_model_state_is_reinitialised_and_flagged(core, inputs, db) -> No
     assert core.counters()["model.reinit"] == 1
     assert out["VirtualTempStatus"]["FaultFlags"] & FaultFlag.MODEL_STATE_INVALID
     assert out["VirtualTempStatus"]["ServiceMode"] == ServiceMode.FALLBACK
-    assert out["VirtualTemps"]["ValveBridgeTemp"] < 100.0
+    # Re-initialised from the measured 20 degC coolant; in fallback the valve bridge errs hot
+    # (full-load metal above the coolant plus the fallback margin), never the 5000 K.
+    temps = out["VirtualTemps"]
+    assert temps["CoolantTempEngineOutModel"] < 30.0
+    assert temps["CoolantTempEngineOutModel"] + 50.0 < temps["ValveBridgeTemp"] < 400.0
 
 
 def test_restore_refuses_a_broken_state(core) -> None:

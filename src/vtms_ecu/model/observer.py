@@ -31,7 +31,7 @@ from vtms_ecu.model.linalg import FloatArray
 from vtms_ecu.model.network import Inputs, Model, State, StepInfo
 from vtms_ecu.model.params import ENGINE_OUTLET, N_NODES, NODE_INDEX, RADIATOR, SOLIDS
 
-__all__ = ["Observer", "ObserverParams", "ObserverStep", "reinitialise"]
+__all__ = ["Observer", "ObserverParams", "ObserverStep", "hot_state", "reinitialise"]
 
 SOLIDS_INDEX = tuple(NODE_INDEX[name] for name in SOLIDS)
 
@@ -206,3 +206,23 @@ def reinitialise(state: State | None, temp_K: float) -> State:
     temps[engine] += delta
     pellet = state.pellet_K + delta if math.isfinite(state.pellet_K) else temp_K
     return State.from_temps(temps, pellet, state.opening, state.fan_on)
+
+
+def hot_state(model: Model, temp_K: float, inputs: Inputs, soak_s: float = 60.0) -> State:
+    """A state from scratch that errs hot: every engine node at ``temp_K`` or above it.
+
+    From a uniform state the model runs ``soak_s`` at ``inputs`` (give the fallback operating
+    point, full load): the metal then stands above the coolant by about its full-load
+    difference (the valve bridge some 150 K). Each node keeps that difference where it is
+    positive and sits at ``temp_K`` otherwise; the thermostat starts closed.
+    """
+    state = State.uniform(temp_K)
+    steps = max(1, round(soak_s / 2.0))
+    for _ in range(steps):
+        state, _ = model.step(state, inputs, soak_s / steps)
+    temps = state.temps_K
+    if not np.all(np.isfinite(temps)):
+        return State.uniform(temp_K)
+    offsets = np.maximum(temps - float(temps[ENGINE_OUTLET]), 0.0)
+    offsets[RADIATOR] = 0.0
+    return State.from_temps(temp_K + offsets, temp_K, 0.0, False)

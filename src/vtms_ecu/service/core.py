@@ -34,7 +34,7 @@ from vtms_ecu.canio.units import ZERO_DEGC_K, K_to_degc
 from vtms_ecu.config import ServiceConfig
 from vtms_ecu.errors import ConfigError
 from vtms_ecu.model.network import Inputs, Model, State
-from vtms_ecu.model.observer import Observer, reinitialise
+from vtms_ecu.model.observer import Observer, hot_state, reinitialise
 from vtms_ecu.model.params import ENGINE_OUTLET, HEAD_JACKET, N_NODES, OIL, VALVE_BRIDGE
 from vtms_ecu.supervision.model_monitor import ModelCheck
 from vtms_ecu.supervision.supervisor import (
@@ -155,10 +155,11 @@ class ServiceCore:
             name: int(db.get_message_by_name(name).cycle_time) * 1_000_000
             for name in (*INPUT_MESSAGES, *OUTPUT_MESSAGES)
         }
+        self._supervision_params = supervision or supervision_params_for(vehicle)
         self._supervisor = Supervisor(
             cycle_times_ns={name: cycle_ns[name] for name in INPUT_MESSAGES},
             limits=_si_limits(db),
-            params=supervision or supervision_params_for(vehicle),
+            params=self._supervision_params,
         )
         self._outputs = {
             name: _Output(make_encoder(db, name), cycle_ns[name], counter_key=f"tx.{name}")
@@ -335,6 +336,7 @@ class ServiceCore:
                 info.heat_in_J,
                 info.rejected_J,
                 info.stored_J,
+                float(temps[ENGINE_OUTLET]),
             ),
         )
         if final.reinit_K is not None:
@@ -343,7 +345,7 @@ class ServiceCore:
                 logging.WARNING, "model_reinit", t_ns, "model_reinit", reason=final.reason
             )
             if final.reinit_from_scratch:
-                state = State.uniform(final.reinit_K)
+                state = self._hot_state(final.reinit_K, inputs)
             else:
                 state = reinitialise(state, final.reinit_K)
             self._observer.reset(keep_heat_bias=not final.reinit_from_scratch)
@@ -353,9 +355,21 @@ class ServiceCore:
     def _reinit(self, verdict: TickVerdict, t_ns: int, reason: str) -> None:
         self._count["model.reinit"] += 1
         self._supervisor.report_model_invalid(t_ns)
-        self._state = State.uniform(verdict.initial_temp_K)
+        self._state = self._hot_state(verdict.initial_temp_K, Inputs(**verdict.inputs))  # type: ignore[arg-type]
         self._observer.reset()
         self._limiter.log(logging.ERROR, "model_reinit", t_ns, "model_reinit", reason=reason)
+
+    def _hot_state(self, temp_K: float, inputs: Inputs) -> State:
+        """A state from scratch that errs hot: the metal as hot above ``temp_K`` as at the
+        fallback operating point (full load)."""
+        p = self._supervision_params
+        fallback = inputs._replace(
+            engine_speed_rad_s=p.fallback_engine_speed_rad_s,
+            bmep_Pa=p.fallback_bmep_Pa,
+            engine_running=True,
+            vehicle_speed_m_s=0.0,
+        )
+        return hot_state(self._model, temp_K, fallback)
 
     def _published_temps(self, verdict: TickVerdict) -> dict[str, float]:
         if self._state is None:

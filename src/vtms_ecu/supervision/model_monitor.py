@@ -34,7 +34,10 @@ class ModelCheck:
     """One model step as the supervision sees it.
 
     ``temp_engine_out_model_K`` is the model's engine-out coolant *before* any correction by the
-    sensor (the prediction the rationality monitor compares with the measurement).
+    sensor (the prediction the rationality monitor compares with the measurement);
+    ``temp_engine_out_corrected_K`` the value after it (None: not corrected). Their
+    difference step by step is how far the model *wanted* to move, which the frozen-sensor check
+    needs even while the observer holds the model on a stuck sensor.
     """
 
     temp_engine_out_model_K: float
@@ -44,6 +47,7 @@ class ModelCheck:
     temp_max_K: float
     energy_residual_J: float = 0.0
     energy_scale_J: float = 0.0
+    temp_engine_out_corrected_K: float | None = None
 
     @classmethod
     def from_step(
@@ -54,6 +58,7 @@ class ModelCheck:
         heat_in_J: float = 0.0,
         rejected_J: float = 0.0,
         stored_J: float = 0.0,
+        temp_engine_out_corrected_K: float | None = None,
     ) -> ModelCheck:
         """Build from the state's node temperatures and the step's energy figures."""
         temps = np.asarray(temps_K, dtype=np.float64)
@@ -68,6 +73,7 @@ class ModelCheck:
             temp_max_K=float(np.max(temps)) if finite else math.nan,
             energy_residual_J=residual if math.isfinite(residual) else math.inf,
             energy_scale_J=scale if math.isfinite(scale) else 0.0,
+            temp_engine_out_corrected_K=temp_engine_out_corrected_K,
         )
 
 

@@ -41,6 +41,7 @@ Rules (the fallback table in the README lists them with their detection times):
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 
@@ -212,6 +213,8 @@ class Supervisor:
     _divergence: bool = field(init=False, default=False)
     _raw_measured_K: float | None = field(init=False, default=None)
     _restored_pending: bool = field(init=False, default=False)
+    _prev_out_K: float | None = field(init=False, default=None)
+    _model_path_K: float = field(init=False, default=0.0)
     _last: TickVerdict | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
@@ -391,8 +394,15 @@ class Supervisor:
             tick = self.on_tick(t_ns)
         raw = self._raw_measured_K
         flowing = check.coolant_flowing and tick.mode is not ServiceMode.INIT
+        # The model's own movement: the sum of its open-loop increments, corrections left out.
+        if self._prev_out_K is not None and check.temps_finite:
+            self._model_path_K += check.temp_engine_out_model_K - self._prev_out_K
+        corrected = check.temp_engine_out_corrected_K
+        self._prev_out_K = corrected if corrected is not None else check.temp_engine_out_model_K
+        if not math.isfinite(self._prev_out_K):
+            self._prev_out_K = None
         if raw is not None:
-            self._frozen.update(t_ns, raw, check.temp_engine_out_model_K, flowing)
+            self._frozen.update(t_ns, raw, self._model_path_K, flowing)
         measured = tick.measurement_K
         status = self._monitor.update(t_ns, check, measured)
         self._divergence = status.divergence_active
