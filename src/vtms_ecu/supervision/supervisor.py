@@ -83,6 +83,13 @@ _QUALIFIER_OF_MODE = {
     ServiceMode.FALLBACK: Qualifier.SUBSTITUTE,
 }
 _FALLBACK_FAULTS = ENGINE_FAULTS | FaultFlag.MODEL_STATE_INVALID
+#: Faults that are no reason to wait for better inputs before starting the model.
+_NOT_BLOCKING_INIT = (
+    FaultFlag.RESTORED_STATE_UNTRUSTED
+    | FaultFlag.LOOP_OVERRUN
+    | FaultFlag.MODEL_STATE_INVALID
+    | FaultFlag.MODEL_DIVERGENCE
+)
 _NS = 1_000_000_000
 
 
@@ -366,7 +373,7 @@ class Supervisor:
         if not self._initialised:
             all_seen = all(m.last_good_ns is not None for m in self._messages.values())
             window_over = t_ns - self._start_ns >= self.startup_window_ns
-            if (all_seen and not faults) or window_over:
+            if (all_seen and not faults & ~_NOT_BLOCKING_INIT) or window_over:
                 self._initialised = start_model = True
         measured = self._measurement_K(t_ns, faults)
         verdict = self._verdict(
