@@ -134,10 +134,17 @@ class CombinationCheck:
         ns = round(p.combination_debounce_s * 1e9)
         self._p = p
         self._debounce = Debounce(ns, ns)
+        self._suspect = False
 
     @property
     def active(self) -> bool:
+        """The contradiction held for the debounce time: the fault."""
         return self._debounce.active
+
+    @property
+    def suspect(self) -> bool:
+        """The latest engine signals contradict each other (not yet debounced)."""
+        return self._suspect
 
     def update(self, t_ns: int, speed: SiValue, bmep: SiValue, running: SiValue) -> bool:
         p = self._p
@@ -147,6 +154,7 @@ class CombinationCheck:
             bad = speed < p.running_min_speed_rad_s
         else:
             bad = speed > p.stopped_max_speed_rad_s or bmep > p.stopped_max_bmep_Pa
+        self._suspect = bad
         return self._debounce.update(t_ns, bad)
 
 

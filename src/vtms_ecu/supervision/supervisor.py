@@ -23,8 +23,9 @@ Rules (the fallback table in the README lists them with their detection times):
 * **frozen**: the coolant sensor constant while the model's engine-out coolant, with coolant
   flowing, moved a lot (``CoolantSensorFault``).
 * **combination**: engine speed clearly above cranking with ``EngineRunning`` = 0, running with
-  the crankshaft standing, or load without the engine running, for ``combination_debounce_s``:
-  ``InputCombinationImplausible``; the engine data are then not used.
+  the crankshaft standing, or load without the engine running: at once the engine is taken as
+  running (errs hot, DEGRADED); held for ``combination_debounce_s`` it is
+  ``InputCombinationImplausible`` and the engine data are not used.
 * **substitutes** (all err hot): engine data unusable -> the engine running at the fallback
   operating point (full load); vehicle speed -> 0 (no ram air); ambient -> the last good value
   for ``ambient_hold_s``, then ``conservative_ambient_K``; pump and fan -> not commanded / off.
@@ -498,6 +499,11 @@ class Supervisor:
             inputs["bmep_Pa"] = sig["bmep_Pa"].value
             running = sig["engine_running"].value
             inputs["engine_running"] = bool(running) if running is not None else True
+            if self._combination.suspect:
+                # Contradicting engine signals, not yet debounced: assume it runs (errs hot)
+                # and say so (DEGRADED) until the verdict is in.
+                inputs["engine_running"] = True
+                substituted.append("engine_running")
         else:
             inputs["engine_speed_rad_s"] = p.fallback_engine_speed_rad_s
             inputs["bmep_Pa"] = p.fallback_bmep_Pa
