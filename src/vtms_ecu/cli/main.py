@@ -19,6 +19,7 @@ SUBCOMMANDS: dict[str, str] = {
     "run": "run",
     "vehicle": "vehicle",
     "demo": "demo",
+    "import": "import_",
     # further subcommands: one line each, "name": "module under vtms_ecu.cli"
 }
 
