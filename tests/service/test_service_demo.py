@@ -67,7 +67,10 @@ def test_demo_runs_the_daemon_on_the_virtual_bus(db, vehicle) -> None:
     assert summary.frames_rejected == 0
     assert summary.deadline_misses == 0
     assert summary.frames_out == 2 * 1201  # ticks at 0, 0.1, ..., 120 s
-    assert summary.mode_share["normal"] > 0.99
+    # Degraded for a moment at each hybrid engine stop (EngineRunning = 0 while the crankshaft
+    # still spins down above the stopped-engine speed: the supervision takes it as running).
+    assert summary.mode_share["normal"] > 0.9
+    assert summary.mode_share["fallback"] == 0.0
     # The model follows the plant (the same model, fed through CAN's quantisation): 0.5 K.
     assert summary.coolant_model_error_max_K < 0.5
     assert summary.final_degC["ValveBridgeTemp"] > summary.final_degC["StagnantCoolantTemp"]

@@ -9,8 +9,10 @@ model driven with the true operating point. Like the core it never reads a clock
 asks for :meth:`VehicleSim.next_ns` and calls :meth:`VehicleSim.frames_due` at that time.
 
 ``speed`` accelerates the drive: the cycle (and the plant) runs ``speed`` times faster than
-the frame times, which stay at their cycle times. With ``loop`` the cycle starts again at its
-end (the plant keeps its warm state); without it, :attr:`finished` tells when it is over.
+the frame times, which stay at their cycle times; the inputs then change ``speed`` times
+faster too, and a large factor trips the daemon's rate supervision (vehicle speed, say).
+With ``loop`` the cycle starts again at its end (the plant keeps its warm state); without
+it, :attr:`finished` tells when it is over.
 """
 
 from __future__ import annotations
@@ -38,6 +40,12 @@ __all__ = ["VehicleSim", "run_live"]
 
 _NS = 1_000_000_000
 _RAD_S_TO_RPM = 60.0 / (2.0 * math.pi)
+#: Run-up and spin-down rate of the crankshaft, 12000 rpm/s: from idle to rest in 70 ms.
+#: Brisk (a real engine takes a few tenths of a second) but within the supervision's rate
+#: limit, and below its 700 rpm "stopped" limit within one EngineData frame of a stop.
+ENGINE_SLEW_RAD_S2 = 12000.0 / _RAD_S_TO_RPM
+#: Above this the engine ECU reports combustion (EngineRunning = 1) at a start.
+CRANKING_SPEED_RAD_S = 400.0 / _RAD_S_TO_RPM
 
 
 def _clip(value: float, lo: float, hi: float) -> float:
@@ -86,6 +94,8 @@ class VehicleSim:
         self._plant_t_s = 0.0
         self._fan_duty = 0.0
         self.frames_sent = 0
+        self._crank_t_ns: int | None = None
+        self._crank_speed = 0.0
         #: The operating point last sent (SI), for views and summaries.
         self.point: dict[str, float | bool | int] = {}
 
@@ -125,10 +135,12 @@ class VehicleSim:
     def _frame(self, name: str, t_ns: int) -> can.Message:
         point = self._point(t_ns)
         if name == "EngineData":
+            speed_rad_s, running = self._crankshaft(t_ns, point)
+            bmep_bar = point["bmep_Pa"] / 1e5 if running else min(point["bmep_Pa"] / 1e5, 0.0)
             values = {
-                "EngineSpeed": _clip(point["engine_speed_rad_s"] * _RAD_S_TO_RPM, 0.0, 16000.0),
-                "BMEP": _clip(point["bmep_Pa"] / 1e5, -10.0, 40.0),
-                "EngineRunning": 1 if point["engine_running"] else 0,
+                "EngineSpeed": _clip(speed_rad_s * _RAD_S_TO_RPM, 0.0, 16000.0),
+                "BMEP": _clip(bmep_bar, -10.0, 40.0),
+                "EngineRunning": 1 if running else 0,
             }
         elif name == "VehicleData":
             values = {
@@ -154,6 +166,20 @@ class VehicleSim:
             data=encoder.encode(values),
         )
 
+    def _crankshaft(self, t_ns: int, point: dict[str, float | bool | int]) -> tuple[float, bool]:
+        """Engine speed as the engine ECU measures it: the crankshaft has inertia (it runs up
+        and spins down at ENGINE_SLEW_RAD_S2, in frame time) and combustion is reported only
+        above the cranking speed; the driver model's trace jumps at start and stop."""
+        target = float(point["engine_speed_rad_s"])
+        last_t = self._crank_t_ns
+        if last_t is None:
+            speed = target
+        else:
+            step = ENGINE_SLEW_RAD_S2 * (t_ns - last_t) / _NS
+            speed = self._crank_speed + _clip(target - self._crank_speed, -step, step)
+        self._crank_t_ns, self._crank_speed = t_ns, speed
+        return speed, bool(point["engine_running"]) and speed >= CRANKING_SPEED_RAD_S
+
     def _point(self, t_ns: int) -> dict[str, float | bool]:
         if self.point.get("t_ns") == t_ns:  # VehicleData and CoolantData share their times
             return self.point
@@ -162,6 +188,8 @@ class VehicleSim:
         # Linear interpolation on plain lists: numpy's per-call cost dominates for scalars.
         k = max(0, min(bisect_right(times, t) - 1, len(times) - 2))
         w = min(max((t - times[k]) / (times[k + 1] - times[k]), 0.0), 1.0)
+        if self._running[k] != self._running[k + 1]:
+            w = 0.0 if w < 1.0 else 1.0  # engine start or stop: hold, an ECU sends no ramp
         speed, bmep, vspeed = (a[k] + w * (a[k + 1] - a[k]) for a in self._lists)
         self.point = {
             "t_ns": t_ns,
