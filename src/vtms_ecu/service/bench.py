@@ -71,6 +71,13 @@ def _traffic(sim: VehicleSim, channel: str, stop: threading.Event, flood: thread
     this bus are read and dropped (a virtual bus queues everything for every member)."""
     import can
 
+    from .daemon import set_realtime_priority
+
+    # In the daemon's process the loop is the only thread. Here the other ECUs share its
+    # GIL: at normal priority the OS would preempt them while they hold it (load of the
+    # machine), and the loop would wait for the GIL, which it never does when deployed.
+    if RT_PRIORITY > 1:
+        set_realtime_priority(RT_PRIORITY - 1)
     per_burst = round(EXTRA_FRAMES_PER_S * EXTRA_BURST_PERIOD_S)
     extra = [can.Message(arbitration_id=i, is_extended_id=False, data=bytes(8)) for i in EXTRA_IDS]
     clock = MonotonicClock()
