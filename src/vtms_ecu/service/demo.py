@@ -38,6 +38,13 @@ _channels = itertools.count()
 _RAD_S_TO_RPM = 30.0 / math.pi
 #: The wall clock is only consulted when the simulation is this far ahead of it [s].
 _PACE_SLACK_S = 0.005
+_SAMPLE_PERIOD_NS = _NS
+OUTPUT_TEMPS = (
+    "StagnantCoolantTemp",
+    "ValveBridgeTemp",
+    "CoolantTempEngineOutModel",
+    "OilTempModel",
+)
 
 
 @dataclass(frozen=True)
@@ -146,21 +153,27 @@ def run_demo(
         return values
 
     next_view_ns = [0]
+    next_sample_ns = [0]
 
     def after_tick(core_: ServiceCore, t_ns: int) -> None:
         drain_outputs()
         modes[core_.mode] += 1
+        view_due = on_view is not None and t_ns >= next_view_ns[0]
+        # Peaks and the model-vs-sensor error from the bus once per simulated second (and
+        # for each view): decoding every frame would cost more than the daemon itself.
+        if not view_due and t_ns < next_sample_ns[0]:
+            return
+        next_sample_ns[0] = t_ns + _SAMPLE_PERIOD_NS
         temps = decoded("VirtualTemps")
         if temps is None:
             return
-        for name in ("StagnantCoolantTemp", "ValveBridgeTemp", "CoolantTempEngineOutModel",
-                     "OilTempModel"):  # fmt: skip
-            summary.peak_degC[name] = max(summary.peak_degC.get(name, -1e9), temps[name])
         measured = K_to_degc(sim.temp_coolant_K)
-        if core_.model_state is not None:
+        if core_.model_state is not None:  # not the cold-start estimate published in INIT
+            for name in OUTPUT_TEMPS:
+                summary.peak_degC[name] = max(summary.peak_degC.get(name, -1e9), temps[name])
             error = abs(temps["CoolantTempEngineOutModel"] - measured)
             summary.coolant_model_error_max_K = max(summary.coolant_model_error_max_K, error)
-        if on_view is not None and t_ns >= next_view_ns[0]:
+        if view_due:
             next_view_ns[0] = t_ns + round(view_every_s * _NS)
             point = sim.point
             counters = core_.counters()
@@ -171,7 +184,7 @@ def run_demo(
                     engine_speed_rpm=float(point.get("engine_speed_rad_s", 0.0)) * _RAD_S_TO_RPM,
                     engine_running=bool(point.get("engine_running", False)),
                     coolant_measured_degC=measured,
-                    temps_degC={k: float(v) for k, v in temps.items() if "_" not in k},
+                    temps_degC={name: float(temps[name]) for name in OUTPUT_TEMPS},
                     status={
                         k: int(v)
                         for k, v in (decoded("VirtualTempStatus") or {}).items()
@@ -198,9 +211,8 @@ def run_demo(
     summary.frames_out = counters["bus.sent"]
     summary.frames_rejected = counters["rx.rejected"]
     summary.deadline_misses = counters["loop.deadline_missed"]
-    summary.final_degC = {
-        k: float(v) for k, v in latest.get("VirtualTemps", {}).items() if "_" not in k
-    }
+    final = decoded("VirtualTemps") or {}
+    summary.final_degC = {name: float(final[name]) for name in OUTPUT_TEMPS if name in final}
     summary.coolant_measured_end_degC = K_to_degc(sim.temp_coolant_K)
     total = sum(modes.values()) or 1
     summary.mode_share = {mode.name.lower(): n / total for mode, n in modes.items()}
