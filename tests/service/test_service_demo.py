@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import can
 import pytest
 
 from conftest import MS
@@ -85,3 +86,19 @@ def test_demo_command_without_a_terminal_prints_lines_and_summary(capsys) -> Non
     assert "mode=Normal" in lines[-1]
     assert "demo finished: nedc, 130 s simulated" in out
     assert "valve bridge" in out
+
+
+def test_vehicle_command_sends_the_inputs(db) -> None:
+    with can.Bus(interface="virtual", channel="vtms-vehicle-cli") as listener:
+        assert main(["vehicle", "--interface", "virtual", "--channel", "vtms-vehicle-cli",
+                     "--duration", "0.25"]) == 0  # fmt: skip
+        ids = set()
+        while (msg := listener.recv(0.0)) is not None:
+            ids.add(msg.arbitration_id)
+    # All three input messages are due at t = 0; EngineData again every 20 ms.
+    assert ids == {db.get_message_by_name(n).frame_id for n in INPUT_MESSAGES}
+
+
+def test_vehicle_command_refuses_a_bad_speed(capsys) -> None:
+    assert main(["vehicle", "--interface", "virtual", "--speed", "0"]) == 2
+    assert capsys.readouterr().err.startswith("error: --speed")
