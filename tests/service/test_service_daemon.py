@@ -156,13 +156,25 @@ def test_late_tick_skips_deadlines_counts_misses_and_flags_overrun(rig) -> None:
     rig.daemon.add_tick_hook(lambda core, t: rig.clock.advance(350 * MS) if t == 1 * S else None)
     rig.run(3 * S)
     counters = rig.daemon.all_counters()
-    assert counters["loop.deadline_missed"] >= 1
+    assert counters["loop.deadline_missed"] == 1  # one overrun, however many deadlines it cost
     assert counters["loop.skipped_ticks"] == 2  # 1.1 and 1.2 s; 1.3 s runs 50 ms late
     late = [(s, st) for s, st in rig.ticks if st > s]
     assert late == [(1300 * MS, 1350 * MS)]
     status = [v for n, v in rig.published() if n == "VirtualTempStatus"]
     assert any(v["FaultFlags"] & FaultFlag.LOOP_OVERRUN for v in status)
     assert any(v["LoopLag"] == pytest.approx(50.0) for v in status)
+
+
+def test_waking_up_late_skips_and_counts_one_miss(rig) -> None:
+    rig.schedule_nominal(0, 3 * S)
+    # The process is suspended for 300 ms while it waits between two ticks.
+    rig.clock.call_at(1 * S + 50 * MS, lambda: rig.clock.advance(300 * MS))
+    rig.run(3 * S)
+    counters = rig.daemon.all_counters()
+    assert counters["loop.deadline_missed"] == 1
+    assert counters["loop.skipped_ticks"] == 2  # 1.1 and 1.2 s; 1.3 s runs at 1.35 s
+    assert (1300 * MS, 1350 * MS) in rig.ticks
+    assert counters["tick.count"] == 30 - 2
 
 
 class FlakyBus(VirtualBus):

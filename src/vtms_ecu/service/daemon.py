@@ -287,9 +287,11 @@ class Daemon:
             if now >= next_ns:
                 lag = now - next_ns
                 if lag >= period:
+                    # Whole periods lost: skip those deadlines, the next step covers the gap.
                     skipped = lag // period
                     self.counters["loop.skipped_ticks"] += skipped
-                    self.counters["loop.deadline_missed"] += 1
+                    if not missed:  # woke up late (an overrun was counted when it ended)
+                        self.counters["loop.deadline_missed"] += 1
                     next_ns += skipped * period
                     lag = now - next_ns
                     missed = True
