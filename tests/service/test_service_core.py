@@ -181,6 +181,16 @@ def test_outputs_at_their_cycle_with_consecutive_e2e_counters(db, vehicle, input
     assert core.counters()["model.steps"] == 40
 
 
+def test_input_ages_at_the_latest_tick(core, inputs) -> None:
+    run_nominal(core, inputs, 1 * S)  # the last tick at 1 s, inputs until 0.98 / 0.9 s
+    frames = inputs.nominal(1 * S, 1500 * MS, skip=("CoolantData",))
+    list(drive_frames(core, frames, start_ns=1 * S))  # ticks until 1.5 s
+    ages = core.status().input_age_ns
+    assert ages["EngineData"] == 20 * MS  # the last one at 1.48 s
+    assert ages["VehicleData"] == 100 * MS  # at 1.4 s
+    assert ages["CoolantData"] == 600 * MS  # at 0.9 s, none since
+
+
 def test_engine_data_timeout_falls_back_to_substitute(core, inputs, db) -> None:
     run_nominal(core, inputs, 1 * S)
     frames = inputs.nominal(1 * S, 2 * S, skip=("EngineData",))

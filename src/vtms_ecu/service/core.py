@@ -115,6 +115,8 @@ class CoreStatus:
     inputs: Mapping[str, float | bool | None]
     substituted: tuple[str, ...]
     counters: Mapping[str, int]
+    #: Age of the last used frame of each input message at the latest tick [ns]; None: never.
+    input_age_ns: Mapping[str, int | None] = field(default_factory=dict)
 
 
 @dataclass
@@ -198,6 +200,7 @@ class ServiceCore:
             )
         }
         self._limiter = RateLimiter(_log)
+        self._last_used_ns: dict[str, int | None] = dict.fromkeys(INPUT_MESSAGES)
         self._state: State | None = None
         self._restored: State | None = None
         self._last_tick_ns: int | None = None
@@ -256,6 +259,7 @@ class ServiceCore:
             return False
         verdict = self._supervisor.on_frame(name, t_ns, True, si_inputs(decoded.values))
         count["rx.used"] += 1
+        self._last_used_ns[name] = t_ns
         if verdict.rejected_signals:
             count[f"rx.{name}.implausible"] += 1
             self._limiter.log(
@@ -500,6 +504,14 @@ class ServiceCore:
             inputs=MappingProxyType(dict(v.inputs)) if v is not None else MappingProxyType({}),
             substituted=v.substituted if v is not None else (),
             counters=MappingProxyType(self.counters()),
+            input_age_ns=MappingProxyType(
+                {
+                    name: None
+                    if used is None or self._last_tick_ns is None
+                    else self._last_tick_ns - used
+                    for name, used in self._last_used_ns.items()
+                }
+            ),
         )
 
 
