@@ -235,3 +235,21 @@ def test_wrong_crc_frames_ignored_and_counted(bus_session) -> None:
 def test_sigterm_ends_daemon_and_vehicle_cleanly(bus_session) -> None:
     assert bus_session["code"] == 0, bus_session["log"]
     assert bus_session["vehicle_code"] == 0
+
+
+def test_daemon_on_a_can_fd_socket_publishes_classic_frames(bus_session) -> None:
+    # After the main session (vcan0 is free again). The contract frames stay 8-byte classic
+    # frames on an FD-enabled socket: candump prints FD frames with '##'.
+    daemon = Proc("run", "--interface", "socketcan", "--channel", CHANNEL, "--fd")
+    try:
+        daemon.wait_for(" ready ")
+        out = subprocess.run(
+            ["candump", "-L", "-n", "4", f"{CHANNEL},300:7FF,310:7FF"],
+            capture_output=True, text=True, timeout=30, check=True,
+        ).stdout  # fmt: skip
+        assert daemon.stop() == 0
+    finally:
+        daemon.kill()
+    frames = [line.split()[2] for line in out.splitlines()]
+    assert len(frames) == 4
+    assert all("##" not in f and len(f.split("#")[1]) == 16 for f in frames), frames
