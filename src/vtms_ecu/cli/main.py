@@ -17,6 +17,7 @@ SUBCOMMANDS: dict[str, str] = {
     "simulate": "simulate",
     "bench": "bench",
     "state": "state",
+    "import": "import_",
     # further subcommands: one line each, "name": "module under vtms_ecu.cli"
 }
 
