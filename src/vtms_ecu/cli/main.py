@@ -18,6 +18,7 @@ SUBCOMMANDS: dict[str, str] = {
     "bench": "bench",
     "state": "state",
     "import": "import_",
+    "replay": "replay",
     # further subcommands: one line each, "name": "module under vtms_ecu.cli"
 }
 

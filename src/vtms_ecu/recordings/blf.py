@@ -14,6 +14,8 @@ import zlib
 from collections.abc import Iterator
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from .frames import Frame
 
 if TYPE_CHECKING:
@@ -84,12 +86,88 @@ def read_blf(
                 payload = b""
                 tail = b""
             buf = tail + payload if tail else payload
-            rest = yield from _objects(buf, start_ns, ids, stats)
+            rest = yield from _objects_fast(buf, start_ns, ids, stats)
             tail = buf[rest:]
         pos += obj_size
         pos += obj_size % 4  # objects are padded to 4 bytes
     if tail.strip(b"\x00"):
         stats.problem(f"{name}: ends inside an object, {len(tail)} bytes skipped")
+
+
+def _u32(b: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Little-endian uint32 at byte offsets ``at`` of the byte array ``b`` (as int64)."""
+    return (
+        b[at].astype(np.int64)
+        | b[at + 1].astype(np.int64) << 8
+        | b[at + 2].astype(np.int64) << 16
+        | b[at + 3].astype(np.int64) << 24
+    )
+
+
+def _objects_fast(
+    buf: bytes, start_ns: int, ids: frozenset[int] | None, stats: ReadStats
+) -> Iterator[Frame]:
+    """:func:`_objects` with the object walk and the ID filter done by numpy.
+
+    Candidate objects are the ``LOBJ`` signatures in the buffer; when they form an unbroken
+    chain (each starts where the previous one ends, up to the padding) they are the objects, and
+    only the frames of wanted IDs reach Python. Anything else (a signature inside a payload,
+    corruption) is left to the plain walk of :func:`_objects`.
+    """
+    b = np.frombuffer(buf, np.uint8)
+    n = len(b)
+    if n < 64 or ids is None:
+        return (yield from _objects(buf, start_ns, ids, stats))
+    sig = np.flatnonzero((b[:-3] == 0x4C) & (b[1:-2] == 0x4F) & (b[2:-1] == 0x42) & (b[3:] == 0x4A))
+    sig = sig[sig + 16 <= n]
+    if len(sig) == 0 or sig[0] != 0:
+        return (yield from _objects(buf, start_ns, ids, stats))
+    size = _u32(b, sig + 8)
+    ends = sig + size
+    complete = ends <= n
+    k = int(np.argmin(complete)) if not complete.all() else len(sig)
+    pos, size, ends = sig[:k], size[:k], ends[:k]
+    gaps = pos[1:] - ends[:-1]
+    if len(pos) == 0 or (size < 16).any() or (gaps < 0).any() or (gaps >= 8).any():
+        return (yield from _objects(buf, start_ns, ids, stats))
+    # The first incomplete object continues in the next container.
+    rest = int(sig[k]) if k < len(sig) else int(ends[-1] + size[-1] % 4)
+    obj_type = _u32(b, pos + 12)
+    hsize = b[pos + 4].astype(np.int64) | b[pos + 5].astype(np.int64) << 8
+    is_can = (obj_type == CAN_MESSAGE) | (obj_type == CAN_MESSAGE2)
+    if not is_can.all():
+        # Rare objects (CAN FD, error frames, markers): the plain walk keeps the time order.
+        return (yield from _objects(buf, start_ns, ids, stats))
+    can_pos = pos[is_can]
+    data_at = can_pos + hsize[is_can]
+    raw_id = _u32(b, data_at + 4)
+    want = np.isin(raw_id & 0x1FFFFFFF, np.fromiter(ids, np.int64))
+    sel_pos = can_pos[want]
+    sel_data = data_at[want]
+    if len(sel_pos) == 0:
+        return rest
+    flags = _u32(b, sel_pos + 16)
+    stamp = _u32(b, sel_pos + 24) | _u32(b, sel_pos + 28) << 32  # uint64 timestamp
+    stamp = np.where(flags == _TEN_MICS, stamp * 10_000, (stamp + 500) // 1000 * 1000)
+    mflags = b[sel_data + 2]
+    dlc = np.minimum(b[sel_data + 3], 8)
+    chan = (b[sel_data].astype(np.int64) | b[sel_data + 1].astype(np.int64) << 8) - 1
+    sel_id = raw_id[want]
+    remote = (mflags & _REMOTE) != 0
+    if remote.any():
+        stats.skipped["remote frame"] += int(remote.sum())
+    for t, fid, d, length, ch, r in zip(
+        (stamp + start_ns).tolist(),
+        sel_id.tolist(),
+        (sel_data + 8).tolist(),
+        dlc.tolist(),
+        chan.tolist(),
+        remote.tolist(),
+        strict=True,
+    ):
+        if not r:
+            yield Frame(t, fid & 0x1FFFFFFF, buf[d : d + length], bool(fid & _EXT), ch)
+    return rest
 
 
 def _objects(

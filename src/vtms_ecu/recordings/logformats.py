@@ -101,6 +101,12 @@ def _id_pattern(ids: Collection[int]) -> bytes:
 
 def _read_candump(path: Path, ids: Collection[int] | None, stats: ReadStats) -> Iterator[Frame]:
     data = _read_bytes(path)
+    if data and not data.endswith(b"\n"):
+        # candump ends every line: a last line without its end is a file cut while written.
+        end = data.rfind(b"\n") + 1
+        stats.skipped["unreadable line"] += 1
+        stats.problem(f"{path}: the last line is incomplete (file truncated), skipped")
+        data = data[:end]
     pattern = _CANDUMP
     if ids is not None:
         # The ID alternatives in the pattern: the regex engine skips other lines in C.
