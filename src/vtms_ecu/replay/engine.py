@@ -3,10 +3,11 @@
 The core is the daemon's own :class:`~vtms_ecu.service.core.ServiceCore`; only the shell differs.
 The daemon receives with kernel filters on the input IDs, so replay reads only those IDs from the
 log (unrelated traffic is skipped by the log reader before any decoding). Ticks fall on the grid
-``origin + k * period_ns``; a frame at exactly a tick time is fed before the tick, as
-:func:`~vtms_ecu.service.core.drive_frames` does. The origin is, by default, the first frame the
-service itself published in the log (a log recorded from a live run then replays on the live
-run's own tick times, so the outputs are identical), else the first input frame. Input frames
+``origin + k * period_ns``; a frame at exactly a tick time is fed after that tick, as the daemon
+does (its loop ticks as soon as the deadline is reached, then receives). The origin is, by
+default, the first frame the service itself published in the log (a log recorded from a live run
+then replays on the live run's own tick times, so the outputs are identical), else the first
+input frame. Input frames
 before the origin were sent before the service ran: they are not fed (counted).
 
 Result columns: ``time_s`` (from the first tick), every signal of VirtualTemps and
@@ -147,7 +148,7 @@ def replay(
         elif t_ns < origin_ns:  # type: ignore[operator]
             before_origin += 1
             continue
-        while next_ns < t_ns:
+        while next_ns <= t_ns:  # a tick due at the frame's time runs first, as in the daemon
             t0 = time.perf_counter()
             out = tick(next_ns)
             t_core += time.perf_counter() - t0

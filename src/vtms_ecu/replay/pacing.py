@@ -25,13 +25,14 @@ class PlayStats:
     log_span_ns: int = 0  # last minus first frame time in the log
     wall_span_ns: int = 0  # time from the first to the last send, on the clock
     max_late_ns: int = 0  # worst lateness of a send against its deadline
+    speed: float = 1.0
 
     @property
     def drift(self) -> float:
         """Relative error of the replay's duration against the log's at the chosen speed."""
         if not self.log_span_ns:
             return 0.0
-        return self.wall_span_ns / self.log_span_ns - 1.0
+        return self.wall_span_ns * self.speed / self.log_span_ns - 1.0
 
 
 def play(
@@ -48,7 +49,7 @@ def play(
     """
     if not speed > 0:
         raise ValueError(f"speed must be positive, got {speed!r}")
-    stats = PlayStats()
+    stats = PlayStats(speed=speed)
     first_log: int | None = None
     start_wall = 0
     last_sent = 0
