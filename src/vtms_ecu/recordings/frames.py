@@ -2,7 +2,8 @@
 
 Each input message is sampled on its own grid (``GenMsgCycleTime``: EngineData 20 ms, VehicleData
 and CoolantData 100 ms) from the first to the last row of the table: continuous signals are
-interpolated linearly between rows, ``engine_running`` is held from the last row. Values are
+interpolated linearly between rows, ``engine_running`` is held from the last row (derived from
+the engine speed when the table has none). Values are
 clipped to the DBC range, then encoded strictly by :class:`~vtms_ecu.canio.codec.FrameEncoder`,
 which sets the E2E counter and CRC. CoolantData is only sent when the table has a measured
 coolant temperature (without it the service sees the sensor as missing, as on a car without it);
@@ -65,6 +66,10 @@ def _sample(table: pd.DataFrame, column: str, t_s: np.ndarray, held: bool) -> np
 
 def table_frames(table: pd.DataFrame, db: Database, start_ns: int = 0) -> list[Frame]:
     """All input frames for ``table`` (generic column form), sorted by time (stable by ID)."""
+    if "engine_running" not in table.columns:
+        from .tables import RUNNING_MIN_RPM
+
+        table = table.assign(engine_running=(table["engine_speed_rpm"] >= RUNNING_MIN_RPM) * 1.0)
     t_end_s = float(table["time_s"].iloc[-1])
     frames: list[Frame] = []
     for name in INPUT_MESSAGES:

@@ -46,7 +46,7 @@ class ReplayResult:
     duration_s: float
     ticks: int
     before_origin: int  # input frames older than the first tick, not fed
-    timing_s: dict[str, float] = field(default_factory=dict)  # read+decode, model+outputs
+    timing_s: dict[str, float] = field(default_factory=dict)  # wall time by stage
 
     @property
     def faults_seen(self) -> FaultFlag:
@@ -106,7 +106,6 @@ def replay(
     next_ns = origin_ns
     before_origin = 0
     ticks = 0
-    t_core = 0.0
 
     cache: dict[tuple[int, bytes], dict[str, float]] = {}
 
@@ -141,6 +140,8 @@ def replay(
         rows_in.append(decoded_inputs.copy())
 
     t_start = time.perf_counter()
+    perf = time.perf_counter
+    t_rx = t_tick = t_pub = 0.0
     for frame in read_frames(paths, input_ids, stats):
         t_ns = frame.t_ns
         if next_ns is None:
@@ -149,18 +150,20 @@ def replay(
             before_origin += 1
             continue
         while next_ns <= t_ns:  # a tick due at the frame's time runs first, as in the daemon
-            t0 = time.perf_counter()
+            t0 = perf()
             out = tick(next_ns)
-            t_core += time.perf_counter() - t0
+            t1 = perf()
             publish(next_ns, out)
+            t_tick += t1 - t0
+            t_pub += perf() - t1
             ticks += 1
             next_ns += period
             if progress is not None and ticks % 1000 == 0:
                 progress((next_ns - origin_ns) / _NS)  # type: ignore[operator]
-        t0 = time.perf_counter()
+        t0 = perf()
         if on_data(frame.arbitration_id, frame.data, t_ns, frame.is_extended):
             latest_used[frame.arbitration_id] = frame.data
-        t_core += time.perf_counter() - t0
+        t_rx += perf() - t0
     if next_ns is None:
         raise DataError(
             f"no input frames ({', '.join(INPUT_MESSAGES)}) in {', '.join(map(str, paths))}"
@@ -192,5 +195,11 @@ def replay(
         duration_s=(next_ns - origin_ns) / _NS,  # type: ignore[operator]
         ticks=ticks,
         before_origin=before_origin,
-        timing_s={"read_decode_s": t_total - t_core, "core_s": t_core, "total_s": t_total},
+        timing_s={
+            "read_s": t_total - t_rx - t_tick - t_pub,  # log reading and ID filtering
+            "decode_s": t_rx,  # core.on_data: E2E, cantools decoding, SI, supervision
+            "model_s": t_tick,  # core.tick: supervision, model step, output encoding
+            "results_s": t_pub,  # result rows (decoding the published frames)
+            "total_s": t_total,
+        },
     )
