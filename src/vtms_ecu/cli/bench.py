@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"benchmark {report.suite}")
         for key, value in report.figures.items():
             print(
-                f"  {key:34s} {value:.4g}" if isinstance(value, float) else f"  {key:34s} {value}"
+                f"  {key:38s} {value:.4g}" if isinstance(value, float) else f"  {key:38s} {value}"
             )
         for c in report.checks:
             print(
