@@ -8,6 +8,8 @@
   the hybrid's engine-off phases and fuel cut-off, the thermostat opening and regulating, and
   the ambient temperature changing from lap to lap (so neither the state nor the inputs are
   frozen); from it the real-time factor dt / median step;
+- the share of those steps that reused the previous step's propagator (bit-identical
+  results; engine off, or a steady operating point with the thermostat still);
 - the time to simulate one cold NEDC at dt = 0.1 s with `simulate` (the offline path: input
   sampling, every step, recording of every channel), median of three runs.
 
@@ -108,7 +110,9 @@ def run(quick: bool) -> Report:
     inputs = step_inputs(vehicle, dt_s, n)
     start = State.uniform(ZERO_DEGC_K + LAP_AMBIENTS_DEGC[0])
     time_steps(model, start, inputs[: min(n, 2_000)], dt_s)  # warm caches and allocators
+    rebuilds = model.propagator_rebuilds
     times_us = time_steps(model, start, inputs, dt_s) / 1e3
+    reuse = 1.0 - (model.propagator_rebuilds - rebuilds) / n
     median_us = float(np.median(times_us))
     p99_us = float(np.percentile(times_us, 99.0))
     nedc_s, nedc_steps = time_nedc(vehicle, 1 if quick else NEDC_RUNS)
@@ -125,6 +129,8 @@ def run(quick: bool) -> Report:
     for name, mask in (("engine_running", running), ("engine_off", ~running)):
         if mask.any():
             report.figures[f"model_step_median_{name}_us"] = float(np.median(times_us[mask]))
+    # Steps that reused the last propagator (same conductances and dt; the result is the same).
+    report.figures["propagator_reuse_share"] = reuse
     report.figures["timer_overhead_us"] = timer_overhead_ns() / 1e3
     report.figures["real_time_factor"] = dt_s / (median_us * 1e-6) if median_us > 0 else math.inf
     report.check("nedc_simulation_s", nedc_s, "s", "<=", TARGET_NEDC_S)

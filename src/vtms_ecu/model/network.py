@@ -18,6 +18,12 @@ sub-step satisfies h * L_ii / C_i <= 1: the propagator is then non-negative with
 most one, so temperatures neither oscillate nor overshoot at any dt, and the error is second
 order in h. The heat crossing each boundary is integrated with the same rule, so stored
 energy equals heat in minus heat out to round-off.
+
+The step evaluates the physical laws in plain floats and hands two weight vectors to the
+step operator (model/linalg.py): conductances (W/K, they set L) and sources (W, they set b).
+The operator keeps the propagator of the last step and reuses it while the conductances and
+dt are exactly equal, as they are with the engine off or at a steady operating point with
+the thermostat still; only b is then new, and the step costs one matrix-vector product.
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ from typing import NamedTuple
 import numpy as np
 
 from vtms_ecu.model.effects import EffectContext
-from vtms_ecu.model.linalg import FloatArray, solve, solve1
+from vtms_ecu.model.linalg import FloatArray, StepOperator, as_pattern_stack
 from vtms_ecu.model.params import (
     BLOCK_JACKET,
     BLOCK_LINER,
@@ -114,7 +120,12 @@ class StepInfo(NamedTuple):
 
 
 class Model:
-    """The network of one vehicle, precompiled from its parameters. Stateless: step is pure."""
+    """The network of one vehicle, precompiled from its parameters.
+
+    `step` is pure: its result depends on its arguments only. The step operator keeps the
+    last discretised propagator and reuses it when the next step's conductances and dt are
+    exactly the same (model/linalg.py); that changes the time a step takes, never its result.
+    """
 
     def __init__(self, params: ThermalParams) -> None:
         self.params = params
@@ -127,18 +138,18 @@ class Model:
         def blank() -> FloatArray:
             return np.zeros((n1, n1))
 
+        # Conductance patterns (n x n block of L), weights in W/K, in this order:
+        # [conduction + ambient losses (weight 1), convective links, advection paths (mdot*cp),
+        # radiator-to-air]; then the effects' blocks.
         base = blank()
         for a, b, g in p.conduction:
             _laplace(base, a, b, g)
         base[diag, diag] += amb
-        amb_col = blank()
-        amb_col[diag, _ONE] = -amb  # times T_ambient: the source part of the losses
-        patterns = [base, amb_col]
+        conductance = [base]
         for link in p.convection:
             m = blank()
             _laplace(m, link.node_a, link.node_b, 1.0)
-            patterns.append(m)
-        # Advection paths, each scaled by its capacity rate mdot * cp.
+            conductance.append(m)
         for edges in (
             ((BLOCK_JACKET, HEAD_JACKET), (HEAD_JACKET, ENGINE_OUTLET)),  # the whole pump flow
             ((ENGINE_OUTLET, RADIATOR), (RADIATOR, BLOCK_JACKET)),
@@ -149,61 +160,108 @@ class Model:
             for up, down in edges:
                 m[down, down] += 1.0
                 m[down, up] -= 1.0
-            patterns.append(m)
-        rad_diag, rad_src = blank(), blank()
+            conductance.append(m)
+        rad_diag = blank()
         rad_diag[RADIATOR, RADIATOR] = 1.0
+        conductance.append(rad_diag)
+        # Source patterns (column of the constant), weights in W: [ambient temperature times
+        # the losses, radiator air temperature times its conductance, wall heat per split node,
+        # friction]; then the effects' columns.
+        amb_col = blank()
+        amb_col[diag, _ONE] = -amb
+        rad_src = blank()
         rad_src[RADIATOR, _ONE] = -1.0
-        patterns += [rad_diag, rad_src]
-        # Heat sources (weights in W): wall heat per split node, then friction.
+        source = [amb_col, rad_src]
         for node, _ in p.heat_input.split:
             m = blank()
             m[node, _ONE] = -1.0
-            patterns.append(m)
+            source.append(m)
         fric = blank()
         fric[OIL, _ONE] = -p.friction.oil_share
         fric[BLOCK_LINER, _ONE] = -(1.0 - p.friction.oil_share)
-        patterns.append(fric)
+        source.append(fric)
+        # An effect's pattern may act on the block, the column or both: its weight goes to
+        # each part that is not zero.
         self._effects = tuple(e for e in p.effects if e.has_terms)  # model/effects.py
+        routes = []
         for effect in self._effects:
-            patterns += effect.patterns()
-        self._gas_split = tuple(p.heat_input.split)
-        self._no_gas = (0.0,) * len(self._gas_split)
+            route = []
+            for pattern in effect.patterns():
+                block, column = pattern.copy(), np.zeros((n1, n1))
+                block[:, _ONE] = 0.0
+                column[:_N, _ONE] = pattern[:_N, _ONE]
+                to_block, to_column = bool(np.any(block)), bool(np.any(column))
+                if to_block:
+                    conductance.append(block)
+                if to_column:
+                    source.append(column)
+                route.append((to_block, to_column))
+            routes.append((effect, tuple(route)))
+        self._effect_routes = tuple(routes)
         # Row-scale by 1/C: the patterns then build A = C^-1 L (the constant row stays zero).
-        stack = np.array(patterns)
         inv_c_aug = 1.0 / np.append(c, 1.0)
-        stack *= inv_c_aug[None, :, None]
-        self._patterns = stack.reshape(len(patterns), n1 * n1)
-        # Upper bound of max_i A_ii as a dot product with the weights (cheap and safe).
-        self._rate_coeffs = tuple(float(r) for r in np.abs(stack[:, diag, diag]).max(axis=1))
-        # With y2 = ((2/h) I + A)^-1 x0 the trapezoidal step is x1 = (4/h) y2 - x0 and the
-        # integral of [T; 1] over it is 2 y2; these rows give the boundary heats from y2.
-        energy = np.zeros((3, n1))
-        energy[0, :_N] = amb
-        energy[1, RADIATOR] = 1.0
-        energy[2, :_N] = c
-        self._energy = energy
+        g_stack = as_pattern_stack(conductance, n1) * inv_c_aug[None, :, None]
+        s_stack = as_pattern_stack(source, n1) * inv_c_aug[None, :, None]
+        self._g_block = g_stack[:, :_N, :_N].copy()
+        integral_rows = np.zeros((2, _N))
+        integral_rows[0] = amb  # ambient losses: amb . integral(T)
+        integral_rows[1, RADIATOR] = 1.0  # radiator node: integral(T_radiator)
+        self._op = StepOperator(g_stack, s_stack, integral_rows, c)
         self._c = c
         self._amb_total = float(amb.sum())
-        self._links = tuple(
-            (
-                lk.floor_W_per_K,
-                lk.ref_W_per_K / lk.mdot_ref_kg_s**lk.exponent,
-                lk.exponent,
-                lk.flow == "coolant",
+        # Convective links: G = floor + coeff * mdot**exponent, one power per (flow, exponent).
+        groups: list[tuple[bool, float]] = []
+        terms = []
+        for lk in p.convection:
+            key = (lk.flow == "coolant", lk.exponent)
+            if key not in groups:
+                groups.append(key)
+            terms.append(
+                (
+                    lk.floor_W_per_K,
+                    lk.ref_W_per_K / lk.mdot_ref_kg_s**lk.exponent,
+                    groups.index(key),
+                )
             )
-            for lk in p.convection
-        )
+        self._link_groups = tuple(groups)
+        self._link_terms = tuple(terms)
+        # The conductance weights with both pumps standing: floors only, no advection, no
+        # radiator air link (it needs coolant flow). One list, never changed.
+        self._still = [1.0, *(t[0] for t in terms), 0.0, 0.0, 0.0, 0.0, 0.0]
         vb, va, vc = _vogel(p.oil)
-        self._vogel = (vb, va, vc)
-        self._nu_ref = math.exp(va + vb / (p.friction.reference_oil_K - vc))
+        fr = p.friction
+        self._friction_k = (
+            *fr.fmep_coefficients_Pa,
+            vb,
+            va,
+            vc,
+            math.exp(va + vb / (fr.reference_oil_K - vc)),
+            fr.viscosity_exponent,
+            fr.max_cold_factor,
+            fr.scale,
+            p.displacement_m3,
+        )
+        rad = p.radiator
+        self._radiator_k = (
+            p.coolant.cp_J_per_kgK,
+            p.air_cp_J_per_kgK,
+            rad.ua_air_ref_W_per_K,
+            rad.mdot_air_ref_kg_s,
+            rad.air_exponent,
+            rad.ua_coolant_ref_W_per_K,
+            rad.mdot_coolant_ref_kg_s,
+            rad.coolant_exponent,
+        )
         hi = p.heat_input
         self._wall_map = tuple(
-            tuple(f * w for f, w in zip(fr, wr, strict=True))
-            for fr, wr in zip(hi.fuel_power_W, hi.wall_heat_fraction, strict=True)
+            tuple(f * w for f, w in zip(fr_, wr, strict=True))
+            for fr_, wr in zip(hi.fuel_power_W, hi.wall_heat_fraction, strict=True)
         )
+        self._gas_split = tuple(hi.split)
+        self._no_gas = [0.0] * len(self._gas_split)
         # The scalars the step needs, flattened once: attribute chains cost more than the
         # arithmetic on this path.
-        th, pump, rad, fan = p.thermostat, p.pump, p.radiator, p.fan
+        th, pump, fan = p.thermostat, p.pump, p.fan
         self._k = (
             pump.kind == "electric",
             pump.flow_per_speed_m3_per_rad,
@@ -228,8 +286,12 @@ class Model:
             hi.scale / (hi.gas_temperature_K - hi.wall_reference_K),
             hi.gas_temperature_K,
         )
-        self._rate_vec = np.array(self._rate_coeffs)
         self._thermostat = th
+
+    @property
+    def propagator_rebuilds(self) -> int:
+        """Steps so far that built their propagator (the others reused the last one)."""
+        return self._op.rebuilds
 
     @property
     def total_capacity_J_per_K(self) -> float:
@@ -242,12 +304,9 @@ class Model:
         convection floors and the ambient losses; no advection, no radiator air link (it needs
         coolant flow), no heat input. Symmetric, and its row sums are the ambient losses.
         """
-        w = np.zeros(self._patterns.shape[0])
-        w[0] = 1.0  # conduction and ambient losses
-        for k, (floor, _coeff, _exponent, _on_coolant) in enumerate(self._links):
-            w[2 + k] = floor  # after [base, ambient source]: one pattern per convective link
-        n1 = _N + 1
-        a = (w @ self._patterns).reshape(n1, n1)[:_N, :_N]
+        w = np.zeros(self._g_block.shape[0])
+        w[: len(self._still)] = self._still
+        a = np.tensordot(w, self._g_block, 1)
         lap = self._c[:, None] * a
         symmetric: FloatArray = 0.5 * (lap + lap.T)  # undo the round-off of the 1/C row scaling
         return symmetric
@@ -282,8 +341,8 @@ class Model:
             gas_coeff,
             t_gas,
         ) = self._k
-        x0 = state.x
-        temps = x0.tolist()
+        temps = state.x.tolist()
+        del temps[_ONE]
         t_out = temps[ENGINE_OUTLET]
         t_amb = inputs.temp_ambient_K
         speed = inputs.engine_speed_rad_s
@@ -305,12 +364,6 @@ class Model:
         m_byp = m_main - m_rad
         m_oil = min(k_oil * speed, max_oil) * rho_oil if running else 0.0
 
-        w = [1.0, t_amb]
-        for floor, coeff, exponent, on_coolant in self._links:
-            mdot = m_pump if on_coolant else m_oil
-            w.append(floor + coeff * mdot**exponent if mdot > 0.0 else floor)
-        w += (m_pump * cp_c, m_rad * cp_c, m_byp * cp_c, m_heater * cp_c)
-
         # Radiator: air from ram pressure, natural draught and the fan; epsilon-NTU.
         fan_on = state.fan_on
         if inputs.fan_duty is None:
@@ -322,11 +375,23 @@ class Model:
         m_air = rho_area * (
             ram * (v_vehicle if v_vehicle > 0.0 else 0.0) + natural + fan_duty * fan_speed
         )
-        g_rad = _radiator_conductance(self.params, m_rad, m_air)
-        w += (g_rad, g_rad * t_amb)
+        g_rad = _radiator_conductance(self._radiator_k, m_rad, m_air) if m_rad > 0.0 else 0.0
 
-        # Wall heat from the maps, driven by the gas-wall temperature difference at the start
-        # of the step (explicit: the gas-side conductance is far below the wall's C/dt).
+        # Conductance weights (W/K): the step operator reuses its propagator while they stay.
+        if m_pump > 0.0 or m_oil > 0.0:
+            powers = []
+            for on_coolant, exponent in self._link_groups:
+                mdot = m_pump if on_coolant else m_oil
+                powers.append(mdot**exponent if mdot > 0.0 else 0.0)
+            cw = [1.0]
+            cw += [floor + coeff * powers[g] for floor, coeff, g in self._link_terms]
+            cw += (m_pump * cp_c, m_rad * cp_c, m_byp * cp_c, m_heater * cp_c, g_rad)
+        else:
+            cw = self._still
+        # Source weights (W): boundary temperatures times conductances, then heat inputs. Wall
+        # heat from the maps, driven by the gas-wall temperature difference at the start of the
+        # step (explicit: the gas-side conductance is far below the wall's C/dt).
+        sw = [t_amb, g_rad * t_amb]
         fuel = 0.0
         wall_W = 0.0
         if running and inputs.bmep_Pa > motoring:
@@ -336,49 +401,28 @@ class Model:
             g_gas = gas_coeff * wall
             for node, share in self._gas_split:
                 q = g_gas * share * (t_gas - temps[node])
-                w.append(q)
+                sw.append(q)
                 wall_W += q
         else:
-            w += self._no_gas
-        friction = self._friction(speed, temps[OIL]) if running else 0.0
-        w.append(friction)
+            sw += self._no_gas
+        friction = _friction(self._friction_k, speed, temps[OIL]) if running else 0.0
+        sw.append(friction)
         if self._effects:
             ctx = EffectContext(
                 temps, t_amb, v_vehicle, speed, inputs.bmep_Pa, fuel, friction, m_pump,
                 m_heater * cp_c, opening, g_rad, fan_duty,
             )  # fmt: skip
-            for effect in self._effects:
-                w += effect.weights(ctx, effect.values)
+            cw = list(cw)
+            for effect, route in self._effect_routes:
+                for value, (to_block, to_column) in zip(
+                    effect.weights(ctx, effect.values), route, strict=True
+                ):
+                    if to_block:
+                        cw.append(value)
+                    if to_column:
+                        sw.append(value)
 
-        # Sub-steps so that h * A_ii <= 1, then Pade(1,1) scaling and squaring.
-        weights = np.array(w)
-        rate = float(self._rate_vec @ weights)
-        squarings = 0 if rate * dt_s <= 1.0 else math.ceil(math.log2(rate * dt_s))
-        h = dt_s / (1 << squarings)
-        n1 = _N + 1
-        mat = (weights @ self._patterns).reshape(n1, n1)  # A
-        mat.ravel()[:: n1 + 1] += 2.0 / h  # (2/h) I + A
-        if squarings == 0:
-            y2 = solve1(mat, x0)
-            x1 = (4.0 / h) * y2 - x0
-            amb_y, rad_y, c_y = (self._energy @ y2).tolist()
-            energy_0 = float(self._c @ x0[:_N])
-            energy_1 = (4.0 / h) * c_y - energy_0
-            stored_J = energy_1 - energy_0
-            amb_int, rad_int = 2.0 * amb_y, 2.0 * rad_y
-        else:
-            prop = (4.0 / h) * solve(mat, np.eye(n1)) - np.eye(n1)
-            sums = np.eye(n1)
-            for _ in range(squarings):
-                sums = sums + prop @ sums
-                prop = prop @ prop
-            x1 = prop @ x0
-            integral = h * (sums @ x0) + (0.5 * h) * (x1 - x0)
-            amb_y, rad_y, _ = (self._energy @ integral).tolist()
-            energy_1 = float(self._c @ x1[:_N])
-            stored_J = energy_1 - float(self._c @ x0[:_N])
-            amb_int, rad_int = amb_y, rad_y
-
+        x1, (amb_int, rad_int), energy_1, energy_0, substeps = self._op.step(temps, cw, sw, dt_s)
         radiator_J = g_rad * (rad_int - t_amb * dt_s)
         ambient_J = amb_int - self._amb_total * t_amb * dt_s
         heat_in_J = (wall_W + friction) * dt_s
@@ -397,27 +441,26 @@ class Model:
             ambient_J / dt_s,
             heat_in_J,
             radiator_J + ambient_J,
-            stored_J,
-            1 << squarings,
+            energy_1 - energy_0,
+            substeps,
         )
         return State(x1, pellet, opening, fan_on), info
 
-    def _friction(self, speed_rad_s: float, temp_oil_K: float) -> float:
-        f = self.params.friction
-        n_krpm = speed_rad_s * (60.0 / (2000.0 * math.pi))
-        a, b, c = f.fmep_coefficients_Pa
-        fmep_warm = a + b * n_krpm + c * n_krpm * n_krpm
-        vb, va, vc = self._vogel
-        ratio = math.exp(va + vb / max(temp_oil_K - vc, 1.0)) / self._nu_ref
-        factor: float = ratio**f.viscosity_exponent
-        if factor > f.max_cold_factor:
-            factor = f.max_cold_factor
-        fmep = max(fmep_warm, 0.0) * factor * f.scale
-        return fmep * self.params.displacement_m3 * speed_rad_s / (4.0 * math.pi)
-
     def friction_power_W(self, speed_rad_s: float, temp_oil_K: float) -> float:
         """Friction heat: FMEP(speed) at warm oil, raised by the oil's viscosity when cold."""
-        return self._friction(speed_rad_s, temp_oil_K)
+        return _friction(self._friction_k, speed_rad_s, temp_oil_K)
+
+
+def _friction(k: tuple[float, ...], speed_rad_s: float, temp_oil_K: float) -> float:
+    a, b, c, vb, va, vc, nu_ref, exponent, max_factor, scale, displacement_m3 = k
+    n_krpm = speed_rad_s * (60.0 / (2000.0 * math.pi))
+    fmep_warm = a + b * n_krpm + c * n_krpm * n_krpm
+    ratio = math.exp(va + vb / max(temp_oil_K - vc, 1.0)) / nu_ref
+    factor: float = ratio**exponent
+    if factor > max_factor:
+        factor = max_factor
+    fmep = max(fmep_warm, 0.0) * factor * scale
+    return fmep * displacement_m3 * speed_rad_s / (4.0 * math.pi)
 
 
 def thermostat_step(
@@ -443,22 +486,20 @@ def _laplace(m: FloatArray, a: int, b: int, g: float) -> None:
     m[b, a] -= g
 
 
-def _radiator_conductance(p: ThermalParams, m_coolant: float, m_air: float) -> float:
+def _radiator_conductance(k: tuple[float, ...], m_coolant: float, m_air: float) -> float:
     """Conductance from the radiator node to the air that reproduces epsilon-NTU.
 
     The node is a mixing cell at the radiator's outlet temperature. With inflow capacity rate
     C_c and epsilon-NTU duty Q = eps * C_min * (T_in - T_air), the steady state of the cell
     gives G = eps * C_min * C_c / (C_c - eps * C_min). Cross-flow, both fluids unmixed.
     """
-    rad = p.radiator
-    c_cool = m_coolant * p.coolant.cp_J_per_kgK
-    c_air = m_air * p.air_cp_J_per_kgK
+    cp_coolant, cp_air, ua_air_ref, mdot_air_ref, air_exp, ua_cool_ref, mdot_cool_ref, cool_exp = k
+    c_cool = m_coolant * cp_coolant
+    c_air = m_air * cp_air
     if c_cool <= 1e-9 or c_air <= 1e-9:
         return 0.0
-    ua_air = rad.ua_air_ref_W_per_K * (m_air / rad.mdot_air_ref_kg_s) ** rad.air_exponent
-    ua_cool = (
-        rad.ua_coolant_ref_W_per_K * (m_coolant / rad.mdot_coolant_ref_kg_s) ** rad.coolant_exponent
-    )
+    ua_air = ua_air_ref * (m_air / mdot_air_ref) ** air_exp
+    ua_cool = ua_cool_ref * (m_coolant / mdot_cool_ref) ** cool_exp
     ua = 1.0 / (1.0 / ua_air + 1.0 / ua_cool)
     c_min, c_max = (c_cool, c_air) if c_cool < c_air else (c_air, c_cool)
     ntu = ua / c_min
