@@ -65,16 +65,24 @@ def step_inputs(vehicle: Vehicle, dt_s: float, steps: int) -> list[Inputs]:
     return out[:steps]
 
 
-def time_steps(model: Model, state: State, inputs: list[Inputs], dt_s: float) -> np.ndarray:
-    """Wall time of each step [ns], the state carried from step to step."""
+def time_steps(
+    model: Model, state: State, inputs: list[Inputs], dt_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Wall time of each step [ns], the state carried from step to step, and whether each
+    step built its propagator (True) or reused the last one."""
     times = np.empty(len(inputs), dtype=np.int64)
+    rebuilt = np.empty(len(inputs), dtype=bool)
     clock = time.perf_counter_ns
     step = model.step
+    before = model.propagator_rebuilds
     for k, u in enumerate(inputs):
         t0 = clock()
         state, _ = step(state, u, dt_s)
         times[k] = clock() - t0
-    return times
+        after = model.propagator_rebuilds
+        rebuilt[k] = after != before
+        before = after
+    return times, rebuilt
 
 
 def timer_overhead_ns(samples: int = 20_000) -> float:
@@ -110,9 +118,8 @@ def run(quick: bool) -> Report:
     inputs = step_inputs(vehicle, dt_s, n)
     start = State.uniform(ZERO_DEGC_K + LAP_AMBIENTS_DEGC[0])
     time_steps(model, start, inputs[: min(n, 2_000)], dt_s)  # warm caches and allocators
-    rebuilds = model.propagator_rebuilds
-    times_us = time_steps(model, start, inputs, dt_s) / 1e3
-    reuse = 1.0 - (model.propagator_rebuilds - rebuilds) / n
+    times_ns, rebuilt = time_steps(model, start, inputs, dt_s)
+    times_us = times_ns / 1e3
     median_us = float(np.median(times_us))
     p99_us = float(np.percentile(times_us, 99.0))
     nedc_s, nedc_steps = time_nedc(vehicle, 1 if quick else NEDC_RUNS)
@@ -126,11 +133,16 @@ def run(quick: bool) -> Report:
     report.figures["model_step_p99_us"] = p99_us
     report.figures["model_step_mean_us"] = float(times_us.mean())
     running = np.array([u.engine_running for u in inputs])
-    for name, mask in (("engine_running", running), ("engine_off", ~running)):
+    for name, mask in (
+        ("engine_running", running),
+        ("engine_off", ~running),
+        ("rebuild", rebuilt),
+        ("reuse", ~rebuilt),
+    ):
         if mask.any():
             report.figures[f"model_step_median_{name}_us"] = float(np.median(times_us[mask]))
     # Steps that reused the last propagator (same conductances and dt; the result is the same).
-    report.figures["propagator_reuse_share"] = reuse
+    report.figures["propagator_reuse_share"] = float(np.mean(~rebuilt))
     report.figures["timer_overhead_us"] = timer_overhead_ns() / 1e3
     report.figures["real_time_factor"] = dt_s / (median_us * 1e-6) if median_us > 0 else math.inf
     report.check("nedc_simulation_s", nedc_s, "s", "<=", TARGET_NEDC_S)

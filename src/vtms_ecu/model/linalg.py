@@ -157,17 +157,18 @@ class StepOperator:
         """
         last_dt, last_w, q = self._last
         if not (last_dt == dt_s and last_w == conductance_w):
-            stack = np.array([2.0 / dt_s, *conductance_w]) @ self._stack
+            stack = np.dot(np.array([2.0 / dt_s, *conductance_w]), self._stack)
             nn = self._n * self._n
             rate = float(stack[nn])
             if rate * dt_s > 1.0:
                 return self._squared(temps, conductance_w, source_w, dt_s, rate)
             k = stack[:nn].reshape(self._n, self._n)
             g, left = self._h_terms(dt_s)
-            q = left @ solve(k, g) + self._d
+            q = np.dot(left, solve(k, g))
+            q += self._d
             self._last = (dt_s, conductance_w, q)
             self.rebuilds += 1
-        out = q @ np.array([*temps, 1.0, *source_w])
+        out = np.dot(q, np.array([*temps, 1.0, *source_w]))
         n1 = self._n + 1
         tail = out[n1:].tolist()
         return out[:n1], tail[: self._rows], tail[-2], tail[-1], 1

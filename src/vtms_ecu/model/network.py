@@ -228,6 +228,10 @@ class Model:
         # The conductance weights with both pumps standing: floors only, no advection, no
         # radiator air link (it needs coolant flow). One list, never changed.
         self._still = [1.0, *(t[0] for t in terms), 0.0, 0.0, 0.0, 0.0, 0.0]
+        # The last evaluations of two pure functions of the step, by their exact arguments:
+        # the conductance weights of the last flows, the maps at the last operating point.
+        self._last_weights: tuple[tuple[float, ...], list[float]] = ((), [])
+        self._last_map: tuple[tuple[float, float], float, float] = ((math.nan, math.nan), 0.0, 0.0)
         vb, va, vc = _vogel(p.oil)
         fr = p.friction
         self._friction_k = (
@@ -378,14 +382,19 @@ class Model:
         g_rad = _radiator_conductance(self._radiator_k, m_rad, m_air) if m_rad > 0.0 else 0.0
 
         # Conductance weights (W/K): the step operator reuses its propagator while they stay.
+        # They are a function of these four flows alone: the same flows, the same list.
         if m_pump > 0.0 or m_oil > 0.0:
-            powers = []
-            for on_coolant, exponent in self._link_groups:
-                mdot = m_pump if on_coolant else m_oil
-                powers.append(mdot**exponent if mdot > 0.0 else 0.0)
-            cw = [1.0]
-            cw += [floor + coeff * powers[g] for floor, coeff, g in self._link_terms]
-            cw += (m_pump * cp_c, m_rad * cp_c, m_byp * cp_c, m_heater * cp_c, g_rad)
+            flows = (m_pump, m_oil, m_rad, g_rad)
+            last_flows, cw = self._last_weights
+            if flows != last_flows:
+                powers = []
+                for on_coolant, exponent in self._link_groups:
+                    mdot = m_pump if on_coolant else m_oil
+                    powers.append(mdot**exponent if mdot > 0.0 else 0.0)
+                cw = [1.0]
+                cw += [floor + coeff * powers[g] for floor, coeff, g in self._link_terms]
+                cw += (m_pump * cp_c, m_rad * cp_c, m_byp * cp_c, m_heater * cp_c, g_rad)
+                self._last_weights = (flows, cw)
         else:
             cw = self._still
         # Source weights (W): boundary temperatures times conductances, then heat inputs. Wall
@@ -395,9 +404,11 @@ class Model:
         fuel = 0.0
         wall_W = 0.0
         if running and inputs.bmep_Pa > motoring:
-            fuel, wall = _interp2(
-                speed_bp, bmep_bp, fuel_map, self._wall_map, speed, inputs.bmep_Pa
-            )
+            point = (speed, inputs.bmep_Pa)
+            last_point, fuel, wall = self._last_map
+            if point != last_point:
+                fuel, wall = _interp2(speed_bp, bmep_bp, fuel_map, self._wall_map, *point)
+                self._last_map = (point, fuel, wall)
             g_gas = gas_coeff * wall
             for node, share in self._gas_split:
                 q = g_gas * share * (t_gas - temps[node])
