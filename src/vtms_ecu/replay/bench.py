@@ -6,10 +6,15 @@ The files are written once with python-can's writers and kept in the temporary d
 (``vtms_ecu_bench_replay``) for later runs. Figures: frames per second and real-time factor of
 the whole replay, and its split between reading (with the ID filter), decoding (E2E, cantools,
 supervision of each input frame) and the model (tick: supervision, model step, outputs).
+
+The machine is shared: the real-time factor is checked on the CPU time of the replay process
+(``*_cpu_s``), which other load inflates far less than wall time; the wall-time figures are
+given beside it with the load average at the start.
 """
 
 from __future__ import annotations
 
+import os
 import tempfile
 import time
 from collections.abc import Iterator
@@ -84,6 +89,7 @@ def run(quick: bool) -> Report:
     report = Report("replay")
     report.figures["log_duration_s"] = duration_s
     report.figures["unrelated_frames_per_s"] = NOISE_HZ
+    report.figures["load_average_1min"] = round(os.getloadavg()[0], 2)
     for suffix in (".blf", ".log"):
         name = suffix.lstrip(".")
         path, n_frames = _log(suffix, duration_s)
@@ -99,15 +105,17 @@ def run(quick: bool) -> Report:
         report.figures[f"{name}_file_MB"] = round(path.stat().st_size / 1e6, 1)
         report.figures[f"{name}_read_only_s"] = round(read_only_s, 3)
         report.figures[f"{name}_read_frames_per_s"] = round(n_frames / read_only_s)
-        for stage in ("read_s", "decode_s", "model_s", "results_s", "total_s"):
+        for stage in ("read_s", "decode_s", "model_s", "results_s", "total_s", "cpu_s"):
             report.figures[f"{name}_{stage}"] = round(timing[stage], 3)
-        report.figures[f"{name}_frames_per_s"] = round(n_frames / total)
+        cpu = timing["cpu_s"]
+        report.figures[f"{name}_frames_per_s_cpu"] = round(n_frames / cpu)
+        report.figures[f"{name}_real_time_factor_wall"] = round(duration_s / total, 1)
         report.figures[f"{name}_model_us_per_tick"] = round(
             timing["model_s"] / result.ticks * 1e6, 1
         )
-        rtf = duration_s / total
+        rtf = duration_s / cpu
         if suffix == ".blf":
-            report.check("blf_real_time_factor", rtf, "x", ">=", TARGET_RTF_BLF)
+            report.check("blf_real_time_factor_cpu", rtf, "x", ">=", TARGET_RTF_BLF)
         else:
-            report.figures["log_real_time_factor"] = round(rtf, 1)
+            report.figures["log_real_time_factor_cpu"] = round(rtf, 1)
     return report

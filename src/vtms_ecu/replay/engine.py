@@ -140,6 +140,7 @@ def replay(
         rows_in.append(decoded_inputs.copy())
 
     t_start = time.perf_counter()
+    cpu_start = time.process_time()
     perf = time.perf_counter
     t_rx = t_tick = t_pub = 0.0
     for frame in read_frames(paths, input_ids, stats):
@@ -172,6 +173,7 @@ def replay(
     publish(next_ns, out)
     ticks += 1
     t_total = time.perf_counter() - t_start
+    cpu_total = time.process_time() - cpu_start
     first = rows_t[0] if rows_t else next_ns
     table = pd.DataFrame(
         np.hstack([np.asarray(rows_out, float), np.asarray(rows_in, float)])
@@ -201,5 +203,6 @@ def replay(
             "model_s": t_tick,  # core.tick: supervision, model step, output encoding
             "results_s": t_pub,  # result rows (decoding the published frames)
             "total_s": t_total,
+            "cpu_s": cpu_total,  # CPU time of the whole run (the machine may be shared)
         },
     )
