@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gzip
+import importlib.util
 
 import can
 import pytest
@@ -23,8 +24,8 @@ def logs(tmp_path_factory, traffic):
     base = tmp_path_factory.mktemp("logs")
     paths = {}
     for suffix in WRITABLE:
-        if suffix == ".mf4":
-            pytest.importorskip("asammdf")
+        if suffix == ".mf4" and importlib.util.find_spec("asammdf") is None:
+            continue  # the mf4 extra is not installed: its test skips
         paths[suffix] = base / f"drive{suffix}"
         write_log(paths[suffix], traffic)
     return paths
@@ -36,6 +37,8 @@ def test_every_python_can_reader_is_registered():
 
 @pytest.mark.parametrize("suffix", WRITABLE)
 def test_round_trip(logs, traffic, suffix):
+    if suffix not in logs:
+        pytest.skip("asammdf (the mf4 extra) is not installed")
     stats = ReadStats()
     back = list(read_frames([logs[suffix]], stats=stats))
     # Every format keeps the microsecond (the frames are on a microsecond grid).

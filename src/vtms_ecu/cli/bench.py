@@ -10,6 +10,7 @@ import json
 BENCHMARKS: dict[str, str] = {
     "model": "vtms_ecu.model_bench:run",
     "replay": "vtms_ecu.replay.bench:run",
+    "recordings": "vtms_ecu.replay.bench_recordings:run",
 }
 
 

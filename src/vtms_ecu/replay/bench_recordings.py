@@ -1,0 +1,69 @@
+"""`vtms-ecu bench recordings`: every measured recording imported and replayed end to end.
+
+Each file of ``../shared/data`` (or ``VTMS_DATA_DIR``) goes through its import preset with the
+reference vehicle, into a .blf log with E2E, and through the replay. Figures per preset: files,
+hours of log, CPU real-time factor, and how far the model's engine-out coolant temperature is
+from the measured one (mean and RMS over the rows in ServiceMode Normal). The reference vehicle
+is a 2.0 l diesel, not these cars: the differences show what calibration has to close, they
+are no target. With ``--quick`` one file per preset.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vtms_ecu.benchmarking import Report
+from vtms_ecu.canio.dbc import load_database
+from vtms_ecu.recordings import read_recording, table_frames, write_log
+from vtms_ecu.vehicle import load_vehicle
+
+from .engine import replay
+
+_PRESET_DIRS = {"carobd": "carobd", "kit-seat-leon": "kit_seat_leon"}
+
+
+def data_dir() -> Path:
+    default = Path(__file__).resolve().parents[4] / "shared" / "data"
+    return Path(os.environ.get("VTMS_DATA_DIR", default))
+
+
+def run(quick: bool) -> Report:
+    from vtms_ecu.service.core import ServiceCore
+
+    db, vehicle = load_database(), load_vehicle()
+    report = Report("recordings")
+    root = data_dir()
+    report.figures["data_dir"] = str(root)
+    with tempfile.TemporaryDirectory() as tmp:
+        for preset, folder in _PRESET_DIRS.items():
+            files = sorted((root / folder).glob("*.csv"))[: 1 if quick else None]
+            log_s = cpu_s = 0.0
+            errors: list[np.ndarray] = []
+            for path in files:
+                log = Path(tmp) / f"{path.stem}.blf"
+                write_log(log, table_frames(read_recording(path, preset, vehicle), db))
+                c0 = time.process_time()
+                result = replay([log], ServiceCore(db, vehicle))
+                cpu_s += time.process_time() - c0
+                log_s += result.duration_s
+                t = result.table[result.table["ServiceMode"] == 1]
+                errors.append(
+                    (t["CoolantTempEngineOutModel"] - t["CoolantTempEngineOut"]).to_numpy()
+                )
+            name = preset.replace("-", "_")
+            report.figures[f"{name}_files"] = len(files)
+            if not files:
+                continue
+            err = np.concatenate(errors)
+            report.figures[f"{name}_log_hours"] = round(log_s / 3600, 2)
+            report.figures[f"{name}_real_time_factor_cpu"] = round(log_s / cpu_s, 1)
+            report.figures[f"{name}_coolant_error_mean_K"] = round(float(err.mean()), 2)
+            report.figures[f"{name}_coolant_error_rms_K"] = round(
+                float(np.sqrt((err**2).mean())), 2
+            )
+    return report
