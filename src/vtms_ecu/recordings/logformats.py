@@ -29,6 +29,7 @@ import can
 from vtms_ecu.errors import DataError
 
 from . import blf
+from .candump import read_candump
 from .frames import Frame
 
 __all__ = ["LOG_FORMATS", "LogFormat", "ReadStats", "log_format", "read_frames", "write_log"]
@@ -80,61 +81,14 @@ def _read_bytes(path: Path) -> bytes:
     return path.read_bytes()
 
 
-# --- candump .log ----------------------------------------------------------------------------
-_CANDUMP = re.compile(
-    rb"^[ \t]*\((\d+)\.(\d*)\)[ \t]+(\S+)[ \t]+([0-9A-Fa-f]{1,8})#(#[0-9A-Fa-f])?"
-    rb"([0-9A-Fa-f]*|[Rr]\d?)(?:[ \t]+[RrTt])?[ \t]*\r?$",
-    re.M,
-)
-_CANDUMP_GARBAGE = re.compile(
-    rb"^(?![ \t]*\(\d+\.\d*\)[ \t]+\S+[ \t]+[0-9A-Fa-f]{1,8}#(?:#[0-9A-Fa-f])?"
-    rb"(?:[0-9A-Fa-f]*|[Rr]\d?)(?:[ \t]+[RrTt])?[ \t]*\r?$)(?=[^\r\n]*\S)[^\n]*$",
-    re.M,
-)
-
-
-def _id_pattern(ids: Collection[int]) -> bytes:
-    # candump writes standard IDs as 3 hex digits, extended ones as 8.
-    alts = sorted({f"{i:03X}" for i in ids} | {f"{i:08X}" for i in ids})
-    return b"(?:" + b"|".join(re.escape(a.encode()) for a in alts) + b")"
-
-
+# --- candump .log: see candump.py ----------------------------------------------------------
 def _read_candump(path: Path, ids: Collection[int] | None, stats: ReadStats) -> Iterator[Frame]:
-    data = _read_bytes(path)
-    if data and not data.endswith(b"\n"):
-        # candump ends every line: a last line without its end is a file cut while written.
-        end = data.rfind(b"\n") + 1
-        stats.skipped["unreadable line"] += 1
-        stats.problem(f"{path}: the last line is incomplete (file truncated), skipped")
-        data = data[:end]
-    pattern = _CANDUMP
-    if ids is not None:
-        # The ID alternatives in the pattern: the regex engine skips other lines in C.
-        pattern = re.compile(
-            _CANDUMP.pattern.replace(rb"([0-9A-Fa-f]{1,8})#", b"(" + _id_pattern(ids) + b")#"),
-            re.M | re.I,
-        )
-    for m in _CANDUMP_GARBAGE.finditer(data):
-        stats.skipped["unreadable line"] += 1
-        if stats.skipped["unreadable line"] <= 3:
-            line_no = data.count(b"\n", 0, m.start()) + 1
-            stats.problem(f"{path}:{line_no}: not a candump frame, skipped: {m.group(0)[:60]!r}")
-    for m in pattern.finditer(data):
-        sec, frac, channel, can_id, fd, payload = m.groups()
-        if payload[:1] in (b"R", b"r") or (fd is not None and len(payload) % 2):
-            stats.skipped["remote frame"] += 1
-            continue
-        if len(payload) % 2:
-            stats.skipped["unreadable line"] += 1
-            continue
-        t_ns = int(sec) * NS_PER_S + int((frac + b"000000000")[:9])
-        yield Frame(
-            t_ns,
-            int(can_id, 16),
-            bytes.fromhex(payload.decode()),
-            len(can_id) > 3,
-            channel.decode(),
-        )
+    try:
+        data = _read_bytes(path)
+    except DataError as exc:
+        stats.problem(str(exc))
+        return
+    yield from read_candump(data, path, ids, stats)
 
 
 def _read_blf(path: Path, ids: Collection[int] | None, stats: ReadStats) -> Iterator[Frame]:
