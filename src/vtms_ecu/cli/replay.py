@@ -71,8 +71,9 @@ def run(args: argparse.Namespace) -> int:
         print(line)
     timing = result.timing_s
     print(
-        f"replayed in {timing['total_s']:.2f} s "
-        f"({result.duration_s / max(timing['total_s'], 1e-9):.0f}x real time)"
+        f"replayed in {timing['total_s']:.2f} s ({timing['cpu_s']:.2f} s CPU): "
+        f"{result.duration_s / max(timing['total_s'], 1e-9):.0f}x real time "
+        f"({result.duration_s / max(timing['cpu_s'], 1e-9):.0f}x on CPU time)"
         + (f"; results in {args.out}" if args.out else "")
     )
     return 0
