@@ -16,7 +16,7 @@ from vtms_ecu.errors import DataError, StateFileError
 from vtms_ecu.model.network import State
 from vtms_ecu.persistence.fileformat import StoredState, encode
 from vtms_ecu.recordings import Frame, read_recording, table_frames, write_log
-from vtms_ecu.replay import RESULT_INPUTS, RESULT_OUTPUTS, replay
+from vtms_ecu.replay import RESULT_INPUTS, RESULT_OUTPUTS, replay, replay_frames
 from vtms_ecu.replay.report import summary_lines
 from vtms_ecu.replay.state import restore_from_file
 from vtms_ecu.service.clock import FakeClock
@@ -64,6 +64,8 @@ def test_same_log_twice_is_bit_identical_and_formats_agree(
     log = tmp_path / "drive.log"
     write_log(log, traffic)
     assert replay([log], ServiceCore(db, vehicle)).table.equals(a)
+    # In memory, without a file: the same rows.
+    assert replay_frames(traffic, ServiceCore(db, vehicle)).table.equals(a)
 
 
 def _live_run(db, vehicle, frames: list[Frame], until_ns: int):
@@ -204,6 +206,7 @@ def test_cli_replay_writes_results_plot_and_summary(drive_log, tmp_path, capsys)
 
 
 @pytest.mark.data
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("preset", "name"),
     [

@@ -9,7 +9,7 @@
 
 from __future__ import annotations
 
-from .engine import RESULT_INPUTS, RESULT_OUTPUTS, ReplayResult, replay, tick_origin
+from .engine import RESULT_INPUTS, RESULT_OUTPUTS, ReplayResult, replay, replay_frames, tick_origin
 from .pacing import PlayStats, play
 
 __all__ = [
@@ -19,5 +19,6 @@ __all__ = [
     "ReplayResult",
     "play",
     "replay",
+    "replay_frames",
     "tick_origin",
 ]

@@ -18,7 +18,7 @@ used value of each input signal by DBC name (NaN before the first), in DBC units
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,10 +28,18 @@ import pandas as pd
 from vtms_ecu.canio.dbc import CONTRACT_SIGNALS, INPUT_MESSAGES, OUTPUT_MESSAGES
 from vtms_ecu.canio.faults import FaultFlag
 from vtms_ecu.errors import DataError
+from vtms_ecu.recordings.frames import Frame
 from vtms_ecu.recordings.logformats import ReadStats, read_frames
 from vtms_ecu.service.core import ServiceCore
 
-__all__ = ["RESULT_INPUTS", "RESULT_OUTPUTS", "ReplayResult", "replay", "tick_origin"]
+__all__ = [
+    "RESULT_INPUTS",
+    "RESULT_OUTPUTS",
+    "ReplayResult",
+    "replay",
+    "replay_frames",
+    "tick_origin",
+]
 
 RESULT_OUTPUTS: tuple[str, ...] = tuple(s for m in OUTPUT_MESSAGES for s in CONTRACT_SIGNALS[m])
 RESULT_INPUTS: tuple[str, ...] = tuple(s for m in INPUT_MESSAGES for s in CONTRACT_SIGNALS[m])
@@ -86,6 +94,21 @@ def replay(
         origin_ns = origin
     else:
         raise ValueError(f"origin: {origin!r} is not 'auto', 'first-frame' or ns")
+    frames = read_frames(paths, frozenset(core.receive_ids), stats)
+    return replay_frames(frames, core, origin_ns=origin_ns, progress=progress, stats=stats)
+
+
+def replay_frames(
+    frames: Iterable[Frame],
+    core: ServiceCore,
+    *,
+    origin_ns: int | None = None,
+    progress: Callable[[float], None] | None = None,
+    stats: ReadStats | None = None,
+) -> ReplayResult:
+    """:func:`replay` for frames in time order (e.g. :func:`~vtms_ecu.recordings.table_frames`
+    without a file); ``origin_ns`` None: the first frame. Frames of other IDs are ignored."""
+    stats = stats if stats is not None else ReadStats()
     db = core.db
     decoders = {}
     for name in (*INPUT_MESSAGES, *OUTPUT_MESSAGES):
@@ -143,7 +166,9 @@ def replay(
     cpu_start = time.process_time()
     perf = time.perf_counter
     t_rx = t_tick = t_pub = 0.0
-    for frame in read_frames(paths, input_ids, stats):
+    for frame in frames:
+        if frame.arbitration_id not in input_ids:
+            continue  # the daemon's receive filter
         t_ns = frame.t_ns
         if next_ns is None:
             next_ns = origin_ns = t_ns
@@ -166,9 +191,7 @@ def replay(
             latest_used[frame.arbitration_id] = frame.data
         t_rx += perf() - t0
     if next_ns is None:
-        raise DataError(
-            f"no input frames ({', '.join(INPUT_MESSAGES)}) in {', '.join(map(str, paths))}"
-        )
+        raise DataError(f"no input frames ({', '.join(INPUT_MESSAGES)}) to replay")
     out = tick(next_ns)
     publish(next_ns, out)
     ticks += 1
