@@ -7,9 +7,10 @@ The files are written once with python-can's writers and kept in the temporary d
 the whole replay, and its split between reading (with the ID filter), decoding (E2E, cantools,
 supervision of each input frame) and the model (tick: supervision, model step, outputs).
 
-The machine is shared: the real-time factor is checked on the CPU time of the replay process
-(``*_cpu_s``), which other load inflates far less than wall time; the wall-time figures are
-given beside it with the load average at the start.
+The machine is shared: the real-time factor is checked on the CPU time of the replay
+(``*_cpu_s``; the stages ``*_read_s`` .. ``*_results_s`` are CPU times that add up to it), which
+other load inflates far less than wall time; the wall time (``*_total_s``) and the load average
+at the start are given beside it.
 """
 
 from __future__ import annotations
@@ -94,9 +95,9 @@ def run(quick: bool) -> Report:
         name = suffix.lstrip(".")
         path, n_frames = _log(suffix, duration_s)
         core = ServiceCore(db, vehicle)
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         n_inputs = sum(1 for _ in read_frames([path], core.receive_ids))
-        read_only_s = time.perf_counter() - t0
+        read_only_s = time.thread_time() - t0
         result = replay([path], core, origin="first-frame")
         timing = result.timing_s
         total = timing["total_s"]

@@ -163,8 +163,10 @@ def replay_frames(
         rows_in.append(decoded_inputs.copy())
 
     t_start = time.perf_counter()
-    cpu_start = time.process_time()
-    perf = time.perf_counter
+    cpu_start = time.thread_time()
+    # Stages are timed in CPU time of this thread: the machine may be shared, and wall time
+    # would charge the waits for the processor to whichever stage was running.
+    perf = time.thread_time
     t_rx = t_tick = t_pub = 0.0
     for frame in frames:
         if frame.arbitration_id not in input_ids:
@@ -196,7 +198,7 @@ def replay_frames(
     publish(next_ns, out)
     ticks += 1
     t_total = time.perf_counter() - t_start
-    cpu_total = time.process_time() - cpu_start
+    cpu_total = time.thread_time() - cpu_start
     first = rows_t[0] if rows_t else next_ns
     table = pd.DataFrame(
         np.hstack([np.asarray(rows_out, float), np.asarray(rows_in, float)])
@@ -221,11 +223,11 @@ def replay_frames(
         ticks=ticks,
         before_origin=before_origin,
         timing_s={
-            "read_s": t_total - t_rx - t_tick - t_pub,  # log reading and ID filtering
+            "read_s": cpu_total - t_rx - t_tick - t_pub,  # log reading and ID filtering
             "decode_s": t_rx,  # core.on_data: E2E, cantools decoding, SI, supervision
             "model_s": t_tick,  # core.tick: supervision, model step, output encoding
             "results_s": t_pub,  # result rows (decoding the published frames)
-            "total_s": t_total,
-            "cpu_s": cpu_total,  # CPU time of the whole run (the machine may be shared)
+            "total_s": t_total,  # wall time
+            "cpu_s": cpu_total,  # CPU time of the whole run; the stages above add up to it
         },
     )
