@@ -75,7 +75,8 @@ def _read_csv(path: Path) -> pd.DataFrame:
     except FileNotFoundError:
         raise DataError(f"{path}: no such file") from None
     except (OSError, ValueError, pd.errors.ParserError) as exc:
-        raise DataError(f"{path}: not a readable CSV table ({exc})") from exc
+        reason = " ".join(str(exc).split())  # one line
+        raise DataError(f"{path}: not a readable CSV table ({reason})") from exc
     df = df.loc[:, [c for c in df.columns if not str(c).startswith("Unnamed")]]
     if df.empty:
         raise DataError(f"{path}: the table has no rows")
