@@ -20,6 +20,8 @@ SUBCOMMANDS: dict[str, str] = {
     "vehicle": "vehicle",
     "demo": "demo",
     "import": "import_",
+    "state": "state",
+    "replay": "replay",
     # further subcommands: one line each, "name": "module under vtms_ecu.cli"
 }
 
