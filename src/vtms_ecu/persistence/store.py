@@ -143,7 +143,7 @@ def load_for_start(
     if not decoded.status.usable and path.is_file():
         aside = set_aside(path, decoded.status, now_wall_ns)
     outcome = LoadOutcome(path, decoded, aside)
-    if decoded.status is LoadStatus.OK:
+    if decoded.status in (LoadStatus.OK, LoadStatus.MISSING):  # a first start is no fault
         _log.info(outcome.log_line())
     else:
         _log.warning(outcome.log_line())

@@ -22,6 +22,7 @@ import math
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
+from typing import Protocol
 
 import can
 import numpy as np
@@ -77,6 +78,16 @@ def supervision_params_for(vehicle: Vehicle) -> SupervisionParams:
         fallback_engine_speed_rad_s=vehicle.engine.rated_speed_rad_s,
         fallback_bmep_Pa=vehicle.engine.full_load_bmep_Pa,
     )
+
+
+class StartHook(Protocol):
+    """See :meth:`ServiceCore.set_start_hook`."""
+
+    def initial_state(self, verdict: TickVerdict, t_ns: int) -> State | None: ...
+
+    def after_step(self, before: State, after: State, inputs: Inputs, dt_s: float) -> None: ...
+
+    def adjust(self, verdict: TickVerdict) -> TickVerdict: ...
 
 
 @dataclass(frozen=True)
@@ -200,6 +211,7 @@ class ServiceCore:
         self._external_faults = FaultFlag(0)
         self._verdict: TickVerdict | None = None
         self._temps_K: dict[str, float] = {}
+        self._start_hook: StartHook | None = None
 
     @classmethod
     def from_config(cls, config: ServiceConfig) -> ServiceCore:
@@ -285,6 +297,8 @@ class ServiceCore:
         elif self._state is not None and last is not None and t_ns > last:
             self._step((t_ns - last) / _NS, verdict, t_ns)
         self._last_tick_ns = t_ns
+        if self._start_hook is not None:
+            verdict = self._start_hook.adjust(verdict)
         self._verdict = verdict
         self._temps_K = self._published_temps(verdict)
         return self._due_frames(t_ns, verdict)
@@ -292,6 +306,8 @@ class ServiceCore:
     def _start_model(self, verdict: TickVerdict, t_ns: int) -> None:
         self._count["model.start"] += 1
         restored, self._restored = self._restored, None
+        if restored is None and self._start_hook is not None:
+            restored = self._start_hook.initial_state(verdict, t_ns)
         self._state = restored if restored is not None else State.uniform(verdict.initial_temp_K)
         _log.info(
             "model_started restored=%s initial_degC=%.1f",
@@ -313,6 +329,8 @@ class ServiceCore:
         if not sane or not all(a <= temps[node] <= b for node, a, b in self._published_bounds_K):
             self._reinit(verdict, t_ns, "state not finite or out of bounds")
             return
+        if self._start_hook is not None:
+            self._start_hook.after_step(self._state, state, inputs, dt_s)  # type: ignore[arg-type]
         self._state = state
 
     def _reinit(self, verdict: TickVerdict, t_ns: int, reason: str) -> None:
@@ -370,6 +388,12 @@ class ServiceCore:
         }
 
     # ------------------------------------------------------------------ hooks
+    def set_start_hook(self, hook: StartHook | None) -> None:
+        """Let persistence choose the initial state when INIT ends, follow each model step and
+        hold back the published mode, qualifiers and faults until that start is complete
+        (:class:`vtms_ecu.service.persist.CorePersistence`)."""
+        self._start_hook = hook
+
     def set_fault(self, flag: FaultFlag, active: bool = True) -> None:
         """Set or clear a fault bit owned by the shell (e.g. RESTORED_STATE_UNTRUSTED)."""
         if active:
