@@ -18,6 +18,9 @@ SUBCOMMANDS: dict[str, str] = {
     "bench": "bench",
     "state": "state",
     "import": "import_",
+    "run": "run",
+    "vehicle": "vehicle",
+    "demo": "demo",
     # further subcommands: one line each, "name": "module under vtms_ecu.cli"
 }
 
