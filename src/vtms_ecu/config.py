@@ -64,7 +64,7 @@ class ServiceConfig:
     vehicle: Path | None = None
     dt_s: float | None = None
     state_file: Path | None = None
-    save_period_s: float = 60.0
+    save_period_s: float = 10.0
     log_level: str = "info"
     metrics: bool = False
     metrics_port: int = 9108
@@ -159,7 +159,7 @@ _PARSERS: dict[str, Callable[[object, str], Any]] = {
     "vehicle": _path,
     "dt_s": _float_in(0.001, 10.0, "s"),
     "state_file": _path,
-    "save_period_s": _float_in(1.0, 86_400.0, "s"),
+    "save_period_s": _float_in(0.05, 86_400.0, "s"),
     "log_level": _log_level,
     "metrics": _bool,
     "metrics_port": _int_in(1, 65_535),

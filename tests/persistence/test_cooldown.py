@@ -21,6 +21,7 @@ def _stepped(model, state, elapsed_s, dt_s):
     return state
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("elapsed_s", [1800.0, 7200.0, 43200.0])
 def test_matches_model_step_with_engine_off(model, cooldown, hot_state, elapsed_s):
     # dt 1 s: small against the fastest cool-down mode (~10 s), so Model.step is the

@@ -28,6 +28,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         choices=("debug", "info", "warning", "error"),
         help="log level of the daemon (default: info)",
     )
+    p.add_argument("--state-file", type=Path, help="stored model state for warm starts")
+    p.add_argument("--save-period", dest="save_period_s", type=float, help="[s] (default 10)")
     p.add_argument(
         "--duration", type=float, help="stop after this many seconds (default: run until stopped)"
     )
@@ -73,6 +75,8 @@ def run(args: argparse.Namespace) -> int:
         "vehicle": args.vehicle,
         "dt_s": args.dt_s,
         "log_level": args.service_log_level,
+        "state_file": args.state_file,
+        "save_period_s": args.save_period_s,
     }
     config = load_config(args.config, cli=cli)
     logging.getLogger().setLevel(config.log_level.upper())
@@ -84,6 +88,9 @@ def run(args: argparse.Namespace) -> int:
     link = BusLink(lambda: open_bus(spec), clock, name=spec.describe())
     link.open()
     daemon = Daemon(core, link, clock, notifier=Notifier())
+    from vtms_ecu.service.persist import attach
+
+    attach(daemon, config)  # warm start and periodic saves when state_file is configured
     until = None
     if args.duration is not None:
         until = clock.now_ns() + round(args.duration * 1e9)

@@ -20,20 +20,26 @@ import dataclasses
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from vtms_ecu.canio.faults import FaultFlag, ServiceMode
 from vtms_ecu.model.network import Inputs, Model, State
 from vtms_ecu.persistence.runtime import DEFAULT_SAVE_PERIOD_S, StartGate, StatePersistence
-from vtms_ecu.persistence.store import LoadOutcome
+from vtms_ecu.persistence.store import LoadOutcome, check_state_path
 from vtms_ecu.persistence.warmstart import StartParams, StartPlan
 from vtms_ecu.service.core import ServiceCore
 from vtms_ecu.supervision.supervisor import Qualifiers, TickVerdict
 
-__all__ = ["CorePersistence"]
+if TYPE_CHECKING:
+    from vtms_ecu.config import ServiceConfig
+    from vtms_ecu.service.daemon import Daemon
+
+__all__ = ["CorePersistence", "attach"]
 
 _COOLANT_SENSOR_FAULTS = (
     FaultFlag.COOLANT_DATA_TIMEOUT | FaultFlag.COOLANT_DATA_E2E | FaultFlag.COOLANT_SENSOR_FAULT
 )
+_USABLE_E2E = ("initial", "ok", "ok_some_lost")
 _SEVERITY = {
     ServiceMode.INIT: 3,
     ServiceMode.FALLBACK: 2,
@@ -98,20 +104,23 @@ class CorePersistence:
     # -- the core's hook -------------------------------------------------------------------
 
     def initial_state(self, verdict: TickVerdict, t_ns: int) -> State | None:
-        ambient = _number(verdict.inputs.get("temp_ambient_K"))
-        self.plan = self.store.plan(self.wall_ns(), _measured_coolant(verdict), ambient)
+        coolant = _measured_coolant(verdict, self.core)
+        self.plan = self.store.plan(self.wall_ns(), coolant, _measured_ambient(verdict))
         self.gate = StartGate(self.store.model, self.plan, self.store.params)
         return self.plan.state
 
     def after_step(self, before: State, after: State, inputs: Inputs, dt_s: float) -> None:
-        self._ambient_K = inputs.temp_ambient_K
         if self.gate is not None:
             self.gate.step(before, after, inputs, dt_s)
 
     def adjust(self, verdict: TickVerdict) -> TickVerdict:
-        ambient = _number(verdict.inputs.get("temp_ambient_K"))
-        if ambient is not None:
-            self._ambient_K = ambient
+        # The ambient stored with the state: the last measured one; a substitute only while
+        # none was ever measured (the cool-down after key-off relaxes toward it).
+        measured = _measured_ambient(verdict)
+        if measured is not None:
+            self._ambient_K = measured
+        elif self._ambient_K is None:
+            self._ambient_K = _number(verdict.inputs.get("temp_ambient_K"))
         gate = self.gate
         if gate is None or gate.complete:
             return verdict
@@ -131,16 +140,43 @@ class CorePersistence:
         )
 
 
-def _measured_coolant(verdict: TickVerdict) -> float | None:
+def _measured_coolant(verdict: TickVerdict, core: ServiceCore) -> float | None:
     """The plausible coolant sensor value at this tick, if the supervision has one."""
     if hasattr(verdict, "measurement_K"):  # supervision that names it
         return _number(verdict.measurement_K)
-    if verdict.faults & _COOLANT_SENSOR_FAULTS:
+    # Supervision v1 gives the measured coolant as the cold-start temperature, else the
+    # ambient: a sensor that never sent a usable frame, or has a fault, measured nothing.
+    counters = core.counters()
+    seen = sum(counters.get(f"rx.CoolantData.{s}", 0) for s in _USABLE_E2E)
+    if not seen or verdict.faults & _COOLANT_SENSOR_FAULTS:
         return None
-    return _number(verdict.initial_temp_K)  # the measured coolant unless the sensor is out
+    return _number(verdict.initial_temp_K)
+
+
+def _measured_ambient(verdict: TickVerdict) -> float | None:
+    """The ambient input unless it is a substitute (a held or conservative value)."""
+    if "temp_ambient_K" in verdict.substituted:
+        return None
+    return _number(verdict.inputs.get("temp_ambient_K"))
 
 
 def _number(x: object) -> float | None:
     if isinstance(x, int | float) and not isinstance(x, bool):
         return float(x)
     return None
+
+
+def attach(daemon: Daemon, config: ServiceConfig) -> CorePersistence | None:
+    """Persistence for `vtms-ecu run` when `state_file` is configured (None otherwise).
+
+    Checks before the loop that the state file's directory is writable (StateFileError),
+    reads the file, and hooks the saves into the daemon's ticks and stop.
+    """
+    if config.state_file is None:
+        return None
+    check_state_path(config.state_file)
+    persist = CorePersistence(daemon.core, config.state_file, save_period_s=config.save_period_s)
+    persist.load()
+    daemon.add_tick_hook(lambda _core, t_ns: persist.after_tick(t_ns))
+    daemon.add_stop_hook(lambda _core, _t_ns: persist.close())
+    return persist
