@@ -25,11 +25,6 @@ from vtms_ecu.service.persist import CorePersistence
 AMBIENT_DEGC = 27.0  # the set has no ambient sensor; its README: Brazil, ~25-30 degC
 WINDOW_S = 120.0  # the start decides the first minutes; the rest of a trip is the model's
 WALL_NS = 1_765_000_000 * 1_000_000_000
-# Faults a start could cause: stale or wrong restored state, invalid state, a sensor or input
-# judged wrong because the model started somewhere else. MODEL_DIVERGENCE is left out: the
-# reference vehicle (a 2.0 l diesel) warms up more slowly than this 1.5 l petrol engine, by
-# 20 K after 4 min on the cold start live1 just as on these warm ones; that is calibration.
-START_FAULTS = ~FaultFlag.MODEL_DIVERGENCE
 
 
 def _warm_restarts(data_dir, vehicle):
@@ -99,7 +94,8 @@ def test_warm_restarts_start_from_the_sensor_without_a_fault(warm_restarts, vehi
         first_degC = float(table["coolant_engine_out_degC"].iloc[0])
         assert persist.plan is not None and persist.plan.kind is StartKind.COLD, name
         assert persist.plan.state.temps_K[ENGINE_OUTLET] == pytest.approx(first_degC + 273.15)
-        assert not faults & START_FAULTS, (name, faults)
+        # No fault of any kind: no restored-state, model-state, divergence or sensor fault.
+        assert faults == FaultFlag(0), (name, faults)
         # The start gate ends on its own within the window (the pump runs from the start).
         assert persist.gate is not None and persist.gate.complete, name
         assert modes[-1][1] is ServiceMode.NORMAL, name

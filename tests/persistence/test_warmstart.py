@@ -115,13 +115,16 @@ def test_no_coolant_measurement_takes_the_stored_state_unchecked(
 def test_no_usable_file_is_a_cold_start_in_init(model, cooldown, status):
     coolant = 273.15 + 55.0
     plan = plan_start(cooldown, Decoded(status, "x"), SAVED_NS, coolant, AMBIENT_K)
-    assert plan.kind is StartKind.COLD and not plan.untrusted
+    assert plan.kind is StartKind.COLD
+    # A first start is no fault; a file that was there but unusable is reported meanwhile.
+    assert plan.untrusted is (status is not LoadStatus.MISSING)
     assert plan.state.temps_K[ENGINE_OUTLET] == coolant
     gate = StartGate(model, plan)
     assert gate.mode == ServiceMode.INIT and gate.min_qualifier == Qualifier.NOT_AVAILABLE
-    assert gate.fault == FaultFlag(0)
+    expected = FaultFlag.RESTORED_STATE_UNTRUSTED if plan.untrusted else FaultFlag(0)
+    assert gate.fault == expected
     _run(model, gate, plan.state, IDLE, 120.0)
-    assert gate.complete and gate.mode is None
+    assert gate.complete and gate.mode is None and gate.fault == FaultFlag(0)
 
 
 def test_cold_start_of_a_soaked_engine_is_complete_at_once(model, cooldown):

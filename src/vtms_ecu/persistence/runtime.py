@@ -240,7 +240,7 @@ class StartGate:
     def step(self, before: State, after: State, inputs: Inputs, dt_s: float) -> None:
         if self.complete:
             return
-        self.convergence.step(before, after, inputs, dt_s)
+        self.convergence.step(before, inputs, dt_s)
         if self.convergence.done and not self._logged:
             self._logged = True
             _log.info("start (%s) complete: the initial state is forgotten", self.plan.kind.value)

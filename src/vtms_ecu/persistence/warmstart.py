@@ -17,7 +17,8 @@ UNCHECKED  a usable file and no coolant measurement (the sensor is out): the pro
         state, untrusted (qualifier 1) until converged.
 COLD    no usable file (missing, corrupt, truncated, other version or vehicle, future-dated):
         initialised from the measured coolant and ambient temperatures (`CoolDown.soak_profile`),
-        ServiceMode INIT until the model has converged.
+        ServiceMode INIT until the model has converged (and RestoredStateUntrusted meanwhile
+        when a file was there but rejected).
 
 Convergence is measured, not assumed. `Convergence` carries the initial error through the
 network's own dynamics: a second copy of the network, started from the initial state displaced
@@ -36,6 +37,7 @@ running (the coolant mixes and the metal follows it), never at a standstill with
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from enum import Enum
@@ -46,7 +48,7 @@ from vtms_ecu.model.cooldown import CoolDown
 from vtms_ecu.model.linalg import FloatArray
 from vtms_ecu.model.network import Inputs, Model, State
 from vtms_ecu.model.params import ENGINE_OUTLET, HEAD_JACKET, OIL, VALVE_BRIDGE
-from vtms_ecu.persistence.fileformat import Decoded, StoredState
+from vtms_ecu.persistence.fileformat import Decoded, LoadStatus, StoredState
 
 __all__ = ["Convergence", "StartKind", "StartParams", "StartPlan", "plan_start"]
 
@@ -88,11 +90,13 @@ class StartPlan:
     predicted_coolant_K: float | None = None  # engine outlet after propagating the file
     measured_coolant_K: float | None = None
     temp_ambient_K: float | None = None  # the ambient the soak relaxed to
+    file_rejected: bool = False  # a cold start because the file was there but unusable
 
     @property
     def untrusted(self) -> bool:
-        """A stored state existed but contradicted the measurement or could not be checked."""
-        return self.kind in (StartKind.REINIT, StartKind.UNCHECKED)
+        """A stored state existed but was rejected, contradicted the measurement or could not
+        be checked: published as RestoredStateUntrusted until the start is complete."""
+        return self.file_rejected or self.kind in (StartKind.REINIT, StartKind.UNCHECKED)
 
     def log_line(self) -> str:
         parts = [f"start: {self.kind.value}"]
@@ -124,7 +128,9 @@ def plan_start(
     stored = decoded.stored if decoded is not None and decoded.status.usable else None
     if stored is None:
         why = decoded.status.value if decoded is not None else "no state file configured"
-        return _fresh(cooldown, StartKind.COLD, why, coolant, ambient, p)
+        plan = _fresh(cooldown, StartKind.COLD, why, coolant, ambient, p)
+        rejected = decoded is not None and decoded.status is not LoadStatus.MISSING
+        return dataclasses.replace(plan, file_rejected=rejected)
 
     elapsed_s = max(stored.age_s(now_wall_ns), 0.0)  # within the future tolerance: now
     soak_ambient = _soak_ambient(stored, ambient)
@@ -214,7 +220,7 @@ def _duration(s: float) -> str:
 class Convergence:
     """Whether the model has forgotten its uncertain initial state (see the module doc).
 
-    Call `step` after each model step with the state before and after it, the inputs and dt.
+    Call `step` with the state before each model step, its inputs and dt.
     `done` latches: once converged, the start is over and nothing more is computed.
     """
 
@@ -237,13 +243,19 @@ class Convergence:
         unseen = float(np.max(np.abs(error[list(PUBLISHED_NODES)] - seen)))
         return unseen if math.isfinite(unseen) else math.inf
 
-    def step(self, before: State, after: State, inputs: Inputs, dt_s: float) -> bool:
-        """Carry the error over the step `before` -> `after`; True once converged."""
+    def step(self, before: State, inputs: Inputs, dt_s: float) -> bool:
+        """Carry the error over one step from `before`; True once converged.
+
+        The error is the difference of two steps of the bare network from `before` and from
+        `before` + error, so that corrections applied to the real state (the observer, a
+        re-initialisation by the supervision) do not count as forgetting.
+        """
         if self.done:
             return True
         shadow = State(before.x + self._error, before.pellet_K, before.opening, before.fan_on)
         shadow, _ = self._model.step(shadow, inputs, dt_s)
-        self._error = shadow.x - after.x
+        base, _ = self._model.step(before, inputs, dt_s)
+        self._error = shadow.x - base.x
         self.spread_K = self._spread(self._error)
         if self.spread_K <= self._tol:
             self.done = True

@@ -107,11 +107,22 @@ class CorePersistence:
         coolant = _measured_coolant(verdict, self.core)
         self.plan = self.store.plan(self.wall_ns(), coolant, _measured_ambient(verdict))
         self.gate = StartGate(self.store.model, self.plan, self.store.params)
+        self._report_restored(not self.plan.untrusted or self.gate.complete, t_ns)
         return self.plan.state
 
     def after_step(self, before: State, after: State, inputs: Inputs, dt_s: float) -> None:
-        if self.gate is not None:
-            self.gate.step(before, after, inputs, dt_s)
+        gate = self.gate
+        if gate is not None and not gate.complete:
+            gate.step(before, after, inputs, dt_s)
+            if gate.complete and self.plan is not None and self.plan.untrusted:
+                self._report_restored(True, None)
+
+    def _report_restored(self, trusted: bool, t_ns: int | None) -> None:
+        # Supervision that knows about restored states holds its own mode for them; the
+        # gate's hold-back in `adjust` applies in any case.
+        report = getattr(self.core, "report_restored", None)
+        if report is not None:
+            report(trusted, t_ns)
 
     def adjust(self, verdict: TickVerdict) -> TickVerdict:
         # The ambient stored with the state: the last measured one; a substitute only while
