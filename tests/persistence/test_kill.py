@@ -14,9 +14,7 @@ SAVE_PERIOD_S = 0.2  # frequent saves, so that many kills land between and durin
 
 @pytest.mark.slow
 def test_sigkill_never_leaves_a_bad_or_stale_file(tmp_path):
-    kills = kill_runs(
-        20, tmp_path, save_period_s=SAVE_PERIOD_S, parallel=4, kill_window_s=(0.2, 5.0), seed=6
-    )
+    kills = kill_runs(20, tmp_path, save_period_s=SAVE_PERIOD_S, parallel=4, seed=6)
     figures = judge(kills, SAVE_PERIOD_S)
     assert figures["kills"] == 20
     assert [k for k in kills if k.status != "ok"] == []
@@ -24,4 +22,6 @@ def test_sigkill_never_leaves_a_bad_or_stale_file(tmp_path):
     # disk is at most one period old, plus the write in flight and the tick's lag on a loaded
     # machine; one tick (100 ms) of slack bounds both.
     assert figures["stale_files"] == 0, [k.age_s for k in kills]
-    assert figures["kills_after_a_save_of_the_run"] >= 1  # the check above was exercised
+    # Most kills hit a daemon that was saving (the others hit its start): the check above
+    # was exercised.
+    assert figures["kills_after_a_save_of_the_run"] >= 10

@@ -23,6 +23,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,7 +40,7 @@ TICK_S = 0.1  # the daemon's period with the reference vehicle
 class Kill:
     """One SIGKILL and what the state file said afterwards."""
 
-    run: int
+    run: int  # within its lane
     at_s: float  # after the process was started
     status: str  # verdict of the file after the kill
     age_s: float | None  # kill time - saved time of the file; None: no file
@@ -62,7 +63,7 @@ def _daemon_command(path: Path, channel: str, save_period_s: float) -> list[str]
         "--save-period",
         f"{save_period_s:g}",
         "--log-level",
-        "error",
+        "info",
     ]
 
 
@@ -72,63 +73,96 @@ def kill_runs(
     *,
     save_period_s: float = 0.2,
     parallel: int = 2,
-    kill_window_s: tuple[float, float] = (0.2, 4.0),
+    early_share: float = 0.3,
     seed: int = 1,
 ) -> list[Kill]:
-    """Start, randomly kill and check `n` daemon runs, `parallel` at a time (own files)."""
+    """Start, randomly kill and check `n` daemon runs in `parallel` lanes (one file each).
+
+    A share `early_share` of the kills falls at a random moment of the first 2.5 s after the
+    process start (importing, reading the file, the start-up window: the previous file must
+    survive all of that); the others at a random moment of the 2 s after the daemon logged
+    its start decision, when it saves every period.
+    """
+    lanes = [workdir / f"lane{i}" for i in range(parallel)]
+    counts = [n // parallel + (1 if i < n % parallel else 0) for i in range(parallel)]
+    results: list[list[Kill]] = [[] for _ in lanes]
+    errors: list[BaseException] = []
+
+    def lane_main(i: int) -> None:
+        try:
+            results[i] = _lane(lanes[i], f"kill{i}", counts[i], save_period_s, early_share,
+                               random.Random(seed * 1000 + i))  # fmt: skip
+        except BaseException as exc:  # re-raised in the caller's thread
+            errors.append(exc)
+
+    threads = [threading.Thread(target=lane_main, args=(i,)) for i in range(parallel)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        raise errors[0]
+    kills = [k for lane in results for k in lane]
+    set_aside = [p.name for lane in lanes for p in lane.glob("state.json.*")]
+    if set_aside:  # a daemon found a bad file at its start: that is a failed load too
+        kills.append(Kill(-1, 0.0, "set-aside:" + ",".join(set_aside), None, False, None))
+    return kills
+
+
+def _lane(
+    lane: Path, channel: str, runs: int, save_period_s: float, early_share: float,
+    rng: random.Random,
+) -> list[Kill]:  # fmt: skip
     from vtms_ecu.persistence.fileformat import LoadStatus
     from vtms_ecu.persistence.store import read_state
     from vtms_ecu.vehicle import load_vehicle
 
     vehicle = load_vehicle()
-    rng = random.Random(seed)
     env = dict(os.environ)
     src = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = src + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    lanes = [workdir / f"lane{i}" for i in range(parallel)]
-    for lane in lanes:
-        lane.mkdir(parents=True, exist_ok=True)
+    lane.mkdir(parents=True, exist_ok=True)
+    path = lane / "state.json"
+    cmd = _daemon_command(path, channel, save_period_s)
     kills: list[Kill] = []
-    had_file = [False] * parallel  # a lane's file may be missing only until its first save
-    run = 0
-    while run < n:
-        batch = []
-        for i, lane in enumerate(lanes[: n - run]):
-            path = lane / "state.json"
-            cmd = _daemon_command(path, f"kill{i}", save_period_s)
-            started_ns = time.time_ns()
-            proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-            batch.append((run, i, path, proc, started_ns, rng.uniform(*kill_window_s)))
-            run += 1
-        for k, i, path, proc, started_ns, at_s in sorted(batch, key=lambda b: b[4] + b[5] * _NS):
-            delay = started_ns / _NS + at_s - time.time()
-            if delay > 0:
-                time.sleep(delay)  # the random moment of the kill: the stimulus, not a wait
-            killed_ns = time.time_ns()
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGKILL)
-            _, err = proc.communicate()
-            if proc.returncode != -signal.SIGKILL:
-                raise RuntimeError(f"daemon ended by itself ({proc.returncode}): {err[-500:]!r}")
-            d = read_state(
-                path, vehicle_id=vehicle.id, vehicle_digest=vehicle.digest, now_wall_ns=killed_ns
+    had_file = False  # the file may be missing only until the lane's first save
+    for k in range(runs):
+        started_ns = time.time_ns()
+        proc = subprocess.Popen(
+            cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+        )
+        assert proc.stderr is not None
+        if rng.random() < early_share:
+            at_ns = started_ns + round(rng.uniform(0.05, 2.5) * _NS)
+        else:
+            for line in proc.stderr:  # blocks until the daemon has decided its start
+                if "start: " in line:
+                    break
+            at_ns = time.time_ns() + round(rng.uniform(0.0, 2.0) * _NS)
+        delay_s = (at_ns - time.time_ns()) / _NS
+        if delay_s > 0:
+            time.sleep(delay_s)  # the random moment of the kill: the stimulus, not a wait
+        killed_ns = time.time_ns()
+        proc.send_signal(signal.SIGKILL)
+        _, err = proc.communicate()
+        if proc.returncode != -signal.SIGKILL:
+            raise RuntimeError(f"daemon ended by itself ({proc.returncode}): {err[-500:]!r}")
+        d = read_state(
+            path, vehicle_id=vehicle.id, vehicle_digest=vehicle.digest, now_wall_ns=killed_ns
+        )
+        stored = d.stored
+        missing_ok = d.status is LoadStatus.MISSING and not had_file
+        had_file = had_file or d.status is not LoadStatus.MISSING
+        kills.append(
+            Kill(
+                k,
+                (killed_ns - started_ns) / _NS,
+                "ok" if missing_ok else d.status.value,
+                stored.age_s(killed_ns) if stored is not None else None,
+                stored is not None and stored.saved_wall_time_ns > started_ns,
+                stored.sequence if stored is not None else None,
             )
-            stored = d.stored
-            missing_ok = d.status is LoadStatus.MISSING and not had_file[i]
-            had_file[i] = had_file[i] or d.status is not LoadStatus.MISSING
-            kills.append(
-                Kill(
-                    k,
-                    (killed_ns - started_ns) / _NS,
-                    "ok" if missing_ok else d.status.value,
-                    stored.age_s(killed_ns) if stored is not None else None,
-                    stored is not None and stored.saved_wall_time_ns > started_ns,
-                    stored.sequence if stored is not None else None,
-                )
-            )
-    set_aside = [p.name for lane in lanes for p in lane.glob("state.json.*")]
-    if set_aside:  # a daemon found a bad file at its start: that is a failed load too
-        kills.append(Kill(-1, 0.0, "set-aside:" + ",".join(set_aside), None, False, None))
+        )
     return kills
 
 
@@ -237,7 +271,7 @@ def run(quick: bool) -> Report:
     with tempfile.TemporaryDirectory(prefix="vtms-kill-") as tmp:
         work = Path(tmp)
         t0 = time.perf_counter()
-        kills = kill_runs(n, work, save_period_s=save_period_s, parallel=2)
+        kills = kill_runs(n, work, save_period_s=save_period_s, parallel=3)
         figures = judge(kills, save_period_s)
         report.figures["kill_series_s"] = time.perf_counter() - t0
         report.figures["save_period_s"] = save_period_s
