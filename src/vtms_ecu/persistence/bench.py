@@ -132,10 +132,12 @@ def _lane(
             cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
         )
         assert proc.stderr is not None
+        seen: list[str] = []
         if rng.random() < early_share:
             at_ns = started_ns + round(rng.uniform(0.05, 2.5) * _NS)
         else:
             for line in proc.stderr:  # blocks until the daemon has decided its start
+                seen.append(line)
                 if "start: " in line:
                     break
             at_ns = time.time_ns() + round(rng.uniform(0.0, 2.0) * _NS)
@@ -146,7 +148,8 @@ def _lane(
         proc.send_signal(signal.SIGKILL)
         _, err = proc.communicate()
         if proc.returncode != -signal.SIGKILL:
-            raise RuntimeError(f"daemon ended by itself ({proc.returncode}): {err[-500:]!r}")
+            log = "".join(seen) + err
+            raise RuntimeError(f"daemon ended by itself ({proc.returncode}): {log[-800:]}")
         d = read_state(
             path, vehicle_id=vehicle.id, vehicle_digest=vehicle.digest, now_wall_ns=killed_ns
         )
