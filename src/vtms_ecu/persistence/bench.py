@@ -274,7 +274,8 @@ def run(quick: bool) -> Report:
     with tempfile.TemporaryDirectory(prefix="vtms-kill-") as tmp:
         work = Path(tmp)
         t0 = time.perf_counter()
-        kills = kill_runs(n, work, save_period_s=save_period_s, parallel=3)
+        # Two daemons at a time: more would load the machine the figures are about.
+        kills = kill_runs(n, work, save_period_s=save_period_s, parallel=2)
         figures = judge(kills, save_period_s)
         report.figures["kill_series_s"] = time.perf_counter() - t0
         report.figures["save_period_s"] = save_period_s
@@ -287,6 +288,7 @@ def run(quick: bool) -> Report:
         report.figures["age_median_s"] = figures["age_median_s"]
         report.figures["age_p99_s"] = figures["age_p99_s"]
         report.figures["age_max_s"] = figures["age_max_s"]
+        report.figures["age_max_beyond_one_period_s"] = figures["age_max_s"] - save_period_s
         report.figures["ages_over_one_period"] = int(figures["ages_over_one_period"])
         _save_costs(report, work)
     _continuity_and_cooldown(report)
