@@ -325,6 +325,7 @@ class Daemon:
         self.link.close()
         nonzero = {k: v for k, v in self.all_counters().items() if v}
         _log.info(kv("stopped", mode=self.core.mode.name, **nonzero))
+        _log.info(self.core.diagnostics_line())  # faults and modes: counts and durations
 
     def _call(self, hook: TickHook, t_ns: int) -> None:
         try:

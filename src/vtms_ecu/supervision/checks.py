@@ -32,9 +32,10 @@ class RateLimit:
 class RateCheck:
     """Flags a value that moved faster than its :class:`RateLimit` allows.
 
-    Every new value is compared with each sample of the last ``window_s``; a violation is
-    reported for that value only (the caller decides how long the fault holds). Values that
-    violate are still remembered: after a genuine jump the new level is the reference.
+    Every new value is compared with the oldest and the newest sample of the last
+    ``window_s``; a violation is reported for that value only (the caller decides how long the
+    fault holds). Values that violate are still remembered: after a genuine jump the new level
+    is the reference.
     """
 
     limit: RateLimit
@@ -48,7 +49,8 @@ class RateCheck:
         while samples and t_ns - samples[0][0] > window_ns:
             samples.popleft()
         violation = False
-        for t_old, v_old in samples:
+        # The oldest sample catches a jump spread over the window, the newest one in a frame.
+        for t_old, v_old in (samples[0], samples[-1]) if samples else ():
             if abs(value - v_old) > lim.rate_per_s * (t_ns - t_old) / _NS + lim.allowance:
                 violation = True
                 break
@@ -117,11 +119,13 @@ class FrozenCheck:
     sensor_span: float
     model_span: float
     _samples: deque[tuple[int, float, float]] = field(init=False, default_factory=deque)
+    _cache: tuple[int, bool] | None = field(init=False, default=None)
 
     def update(self, t_ns: int, measured: float, model: float, relevant: bool = True) -> bool:
         samples = self._samples
         if not relevant:
             samples.clear()
+            self._cache = None
             return False
         if samples and t_ns - samples[-1][0] < round(self.sample_s * _NS):
             return self.frozen(t_ns)
@@ -138,11 +142,16 @@ class FrozenCheck:
         # Only a full window can say "frozen" (90 %: sampling is not exactly periodic).
         if not samples or t_ns - samples[0][0] < round(0.9 * self.window_s * _NS):
             return False
+        if self._cache is not None and self._cache[0] == samples[-1][0]:
+            return self._cache[1]
         meas = [s[1] for s in samples]
         model = [s[2] for s in samples]
-        return max(meas) - min(meas) < self.sensor_span and max(model) - min(model) > (
+        verdict = max(meas) - min(meas) < self.sensor_span and max(model) - min(model) > (
             self.model_span
         )
+        self._cache = (samples[-1][0], verdict)
+        return verdict
 
     def reset(self) -> None:
         self._samples.clear()
+        self._cache = None

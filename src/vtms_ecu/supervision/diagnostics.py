@@ -82,7 +82,7 @@ class FaultStatistics:
                 if prev[1] & bit:
                     active[bit] += t_ns - prev[0]
         end = t_ns if t_ns is not None else (prev[0] if prev is not None else None)
-        duration_ns = end - self._start_ns if end is not None and self._start_ns else 0
+        duration_ns = end - self._start_ns if end is not None and self._start_ns is not None else 0
         faults = {
             _name(bit): {
                 "occurrences": c.occurrences,

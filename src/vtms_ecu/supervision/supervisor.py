@@ -63,6 +63,13 @@ from vtms_ecu.supervision.inputs import (
     is_number,
 )
 from vtms_ecu.supervision.model_monitor import ModelCheck, ModelMonitor
+from vtms_ecu.supervision.verdicts import (
+    QUALIFIER_OF_MODE,
+    FrameVerdict,
+    ModeFilter,
+    Qualifiers,
+    TickVerdict,
+)
 
 __all__ = [
     "ENGINE_FAULTS",
@@ -76,13 +83,6 @@ __all__ = [
     "TickVerdict",
 ]
 
-_SEVERITY = {ServiceMode.NORMAL: 0, ServiceMode.DEGRADED: 1, ServiceMode.FALLBACK: 2}
-_QUALIFIER_OF_MODE = {
-    ServiceMode.INIT: Qualifier.NOT_AVAILABLE,
-    ServiceMode.NORMAL: Qualifier.VALID,
-    ServiceMode.DEGRADED: Qualifier.DEGRADED,
-    ServiceMode.FALLBACK: Qualifier.SUBSTITUTE,
-}
 _FALLBACK_FAULTS = ENGINE_FAULTS | FaultFlag.MODEL_STATE_INVALID
 #: Faults that are no reason to wait for better inputs before starting the model.
 _NOT_BLOCKING_INIT = (
@@ -92,59 +92,14 @@ _NOT_BLOCKING_INIT = (
     | FaultFlag.MODEL_DIVERGENCE
 )
 _NS = 1_000_000_000
-
-
-@dataclass(frozen=True, slots=True)
-class Qualifiers:
-    """Qualifier of each published virtual temperature."""
-
-    stagnant_coolant: Qualifier
-    valve_bridge: Qualifier
-    coolant_engine_out_model: Qualifier
-
-    @classmethod
-    def all(cls, q: Qualifier) -> Qualifiers:
-        return cls(q, q, q)
-
-
-@dataclass(frozen=True, slots=True)
-class FrameVerdict:
-    """What the supervision made of one frame: used at all, and which signals it refused."""
-
-    message: str
-    accepted: bool
-    rejected_signals: tuple[str, ...] = ()
-
-
-@dataclass(frozen=True, slots=True)
-class TickVerdict:
-    """The state of the inputs at one tick and what the model should run on.
-
-    ``inputs`` holds the model's boundary signals by SI name (the fields of
-    ``vtms_ecu.model.network.Inputs``), substitutes included. ``initial_temp_K`` is the
-    temperature a cold start would give every node: the measured coolant, else the ambient.
-    ``start_model`` is True at the tick where INIT ends. ``measurement_K`` is the plausible
-    coolant sensor value the observer may correct with (None: run open loop).
-    ``reinit_K`` (from :meth:`Supervisor.on_model`) asks to re-initialise the model state from
-    that coolant temperature: every node at it if ``reinit_from_scratch`` (the state was
-    invalid), else the state shifted onto it (divergence). ``valve_bridge_margin_K`` is added
-    to the published valve bridge (non-zero in FALLBACK: it errs hot).
-    """
-
-    t_ns: int
-    mode: ServiceMode
-    faults: FaultFlag
-    qualifiers: Qualifiers
-    inputs: Mapping[str, SiValue]
-    substituted: tuple[str, ...]
-    initial_temp_K: float
-    start_model: bool = False
-    timed_out: tuple[str, ...] = ()
-    measurement_K: float | None = None
-    reinit_K: float | None = None
-    reinit_from_scratch: bool = False
-    valve_bridge_margin_K: float = 0.0
-    reason: str = ""
+_TIMEOUT_BIT = {name: bit.value for name, bit in TIMEOUT_FAULT.items()}
+_E2E_BIT = {name: bit.value for name, bit in E2E_FAULT.items()}
+_RANGE_BIT = {name: bit.value for name, bit in RANGE_FAULT.items()}
+_ENGINE = ENGINE_FAULTS.value
+_VEHICLE_SPEED = VEHICLE_SPEED_FAULTS.value
+_AMBIENT = AMBIENT_FAULTS.value
+_COOLANT_DATA = COOLANT_DATA_FAULTS.value
+_COOLANT_SENSOR = COOLANT_SENSOR_FAULTS.value
 
 
 @dataclass
@@ -171,30 +126,6 @@ class _Signal:
 
 
 @dataclass
-class _ModeFilter:
-    """The worst target of the last ``recovery_ns``; DEGRADED at least after a FALLBACK."""
-
-    recovery_ns: int
-    fallback_recovery_ns: int
-    _last_ns: dict[ServiceMode, int] = field(default_factory=dict)
-
-    def update(self, target: ServiceMode, t_ns: int) -> ServiceMode:
-        self._last_ns[target] = t_ns
-        mode = target
-        for candidate, last in self._last_ns.items():
-            if _SEVERITY[candidate] > _SEVERITY[mode] and t_ns - last < self.recovery_ns:
-                mode = candidate
-        fallback = self._last_ns.get(ServiceMode.FALLBACK)
-        if (
-            mode is ServiceMode.NORMAL
-            and fallback is not None
-            and t_ns - fallback < self.fallback_recovery_ns
-        ):
-            mode = ServiceMode.DEGRADED
-        return mode
-
-
-@dataclass
 class Supervisor:
     """Bookkeeping of inputs and model; call on_frame per frame, on_tick + on_model per tick.
 
@@ -214,7 +145,7 @@ class Supervisor:
     _overrun: Hold = field(init=False)
     _model_invalid: Hold = field(init=False)
     _restored: Hold = field(init=False)
-    _mode: _ModeFilter = field(init=False)
+    _mode: ModeFilter = field(init=False)
     _frozen: FrozenCheck = field(init=False)
     _combination: CombinationCheck = field(init=False)
     _monitor: ModelMonitor = field(init=False)
@@ -248,7 +179,7 @@ class Supervisor:
         self._overrun = Hold(round(p.loop_overrun_hold_s * _NS))
         self._model_invalid = Hold(round(p.model_invalid_hold_s * _NS))
         self._restored = Hold(round(p.restored_untrusted_hold_s * _NS))
-        self._mode = _ModeFilter(round(p.recovery_s * _NS), round(p.fallback_recovery_s * _NS))
+        self._mode = ModeFilter(round(p.recovery_s * _NS), round(p.fallback_recovery_s * _NS))
         self._frozen = FrozenCheck(
             p.frozen_window_s, 1.0, p.frozen_sensor_span_K, p.frozen_model_span_K
         )
@@ -337,7 +268,7 @@ class Supervisor:
             self.statistics.record(self._last.t_ns, self._last.faults, self._last.mode)
         if deadline_missed:
             self._overrun.trigger(t_ns)
-        faults = FaultFlag(0)
+        faults = 0  # an int while it is built: IntFlag operators are slow on this path
         timed_out: list[str] = []
         for name, m in self._messages.items():
             since = m.last_good_ns if m.last_good_ns is not None else self._start_ns
@@ -346,51 +277,50 @@ class Supervisor:
                     timed_out.append(name)
                 m.timed_out = True
             if m.timed_out:
-                faults |= TIMEOUT_FAULT[name]
+                faults |= _TIMEOUT_BIT[name]
             if m.e2e_fault:
-                faults |= E2E_FAULT[name]
-        for name, s in self._signals.items():
-            if name in RANGE_FAULT and s.faulty(t_ns):
-                faults |= RANGE_FAULT[name]
+                faults |= _E2E_BIT[name]
+        for name, bit in _RANGE_BIT.items():
+            if self._signals[name].faulty(t_ns):
+                faults |= bit
         # The frozen check sees the sensor as long as nothing else is wrong with it, so that
         # it can also tell when the sensor moves again.
         self._raw_measured_K = self._measurement_K(t_ns, faults)
         if self._frozen.frozen(t_ns):
-            faults |= FaultFlag.COOLANT_SENSOR_FAULT
+            faults |= FaultFlag.COOLANT_SENSOR_FAULT.value
         if self._combination.active:
-            faults |= FaultFlag.INPUT_COMBINATION_IMPLAUSIBLE
-        for hold, bit in (
-            (self._overrun, FaultFlag.LOOP_OVERRUN),
-            (self._model_invalid, FaultFlag.MODEL_STATE_INVALID),
-            (self._restored, FaultFlag.RESTORED_STATE_UNTRUSTED),
-        ):
-            if hold.active(t_ns):
-                faults |= bit
+            faults |= FaultFlag.INPUT_COMBINATION_IMPLAUSIBLE.value
+        if self._overrun.active(t_ns):
+            faults |= FaultFlag.LOOP_OVERRUN.value
+        if self._model_invalid.active(t_ns):
+            faults |= FaultFlag.MODEL_STATE_INVALID.value
+        if self._restored.active(t_ns):
+            faults |= FaultFlag.RESTORED_STATE_UNTRUSTED.value
         if self._divergence:
-            faults |= FaultFlag.MODEL_DIVERGENCE
+            faults |= FaultFlag.MODEL_DIVERGENCE.value
 
         inputs, substituted = self._inputs(t_ns, faults)
         start_model = False
         if not self._initialised:
             all_seen = all(m.last_good_ns is not None for m in self._messages.values())
             window_over = t_ns - self._start_ns >= self.startup_window_ns
-            if (all_seen and not faults & ~_NOT_BLOCKING_INIT) or window_over:
+            if (all_seen and not faults & ~_NOT_BLOCKING_INIT.value) or window_over:
                 self._initialised = start_model = True
         measured = self._measurement_K(t_ns, faults)
-        verdict = self._verdict(
-            TickVerdict(
-                t_ns=t_ns,
-                mode=ServiceMode.INIT,
-                faults=faults,
-                qualifiers=Qualifiers.all(Qualifier.NOT_AVAILABLE),
-                inputs=inputs,
-                substituted=substituted,
-                initial_temp_K=measured if measured is not None else self._held_ambient_K(t_ns),
-                start_model=start_model,
-                timed_out=tuple(timed_out),
-                measurement_K=measured,
-            ),
-            substituted=bool(substituted),
+        flags = FaultFlag(faults)
+        mode, qualifiers, margin = self._publish(t_ns, flags, bool(substituted))
+        verdict = TickVerdict(
+            t_ns=t_ns,
+            mode=mode,
+            faults=flags,
+            qualifiers=qualifiers,
+            inputs=inputs,
+            substituted=substituted,
+            initial_temp_K=measured if measured is not None else self._held_ambient_K(t_ns),
+            start_model=start_model,
+            timed_out=tuple(timed_out),
+            measurement_K=measured,
+            valve_bridge_margin_K=margin,
         )
         self._last = verdict
         return verdict
@@ -427,16 +357,17 @@ class Supervisor:
         if self._frozen.frozen(t_ns):
             faults |= FaultFlag.COOLANT_SENSOR_FAULT
             measured = None
-        verdict = self._verdict(
-            replace(
-                tick,
-                faults=faults,
-                reinit_K=reinit_K,
-                reinit_from_scratch=status.invalid,
-                measurement_K=measured if reinit_K is None else None,
-                reason=status.reason,
-            ),
-            substituted=bool(tick.substituted),
+        mode, qualifiers, margin = self._publish(t_ns, faults, bool(tick.substituted))
+        verdict = replace(
+            tick,
+            mode=mode,
+            faults=faults,
+            qualifiers=qualifiers,
+            valve_bridge_margin_K=margin,
+            reinit_K=reinit_K,
+            reinit_from_scratch=status.invalid,
+            measurement_K=measured if reinit_K is None else None,
+            reason=status.reason,
         )
         self._last = verdict
         return verdict
@@ -452,8 +383,10 @@ class Supervisor:
             self.statistics.record(self._last.t_ns, self._last.faults, self._last.mode)
         return self.statistics.summary(t_ns)
 
-    def _verdict(self, v: TickVerdict, substituted: bool) -> TickVerdict:
-        faults = v.faults
+    def _publish(
+        self, t_ns: int, faults: FaultFlag, substituted: bool
+    ) -> tuple[ServiceMode, Qualifiers, float]:
+        """Mode (with hysteresis), qualifiers and valve-bridge margin for these faults."""
         if not self._initialised:
             target = ServiceMode.INIT
         elif faults & _FALLBACK_FAULTS:
@@ -462,38 +395,33 @@ class Supervisor:
             target = ServiceMode.DEGRADED
         else:
             target = ServiceMode.NORMAL
-        mode = self._mode.update(target, v.t_ns) if self._initialised else target
-        base = _QUALIFIER_OF_MODE[mode]
+        mode = self._mode.update(target, t_ns) if self._initialised else target
+        base = QUALIFIER_OF_MODE[mode]
         coolant_q = base
         if mode is not ServiceMode.INIT and faults & (
             COOLANT_SENSOR_FAULTS | FaultFlag.MODEL_DIVERGENCE
         ):
             coolant_q = Qualifier.SUBSTITUTE
         margin = self.params.fallback_valve_bridge_margin_K if mode is ServiceMode.FALLBACK else 0.0
-        return replace(
-            v,
-            mode=mode,
-            qualifiers=Qualifiers(base, base, max(base, coolant_q)),
-            valve_bridge_margin_K=margin,
-        )
+        return mode, Qualifiers(base, base, max(base, coolant_q)), margin
 
-    def _usable(self, name: str, t_ns: int, faults: FaultFlag, blocking: FaultFlag) -> bool:
+    def _usable(self, name: str, t_ns: int, faults: int, blocking: int) -> bool:
         s = self._signals[name]
         return s.good_ns is not None and not s.faulty(t_ns) and not faults & blocking
 
-    def _measurement_K(self, t_ns: int, faults: FaultFlag) -> float | None:
+    def _measurement_K(self, t_ns: int, faults: int) -> float | None:
         s = self._signals["temp_coolant_engine_out_K"]
-        if self._usable("temp_coolant_engine_out_K", t_ns, faults, COOLANT_SENSOR_FAULTS):
+        if self._usable("temp_coolant_engine_out_K", t_ns, faults, _COOLANT_SENSOR):
             return float(s.value) if is_number(s.value) else None
         return None
 
-    def _inputs(self, t_ns: int, faults: FaultFlag) -> tuple[dict[str, SiValue], tuple[str, ...]]:
+    def _inputs(self, t_ns: int, faults: int) -> tuple[dict[str, SiValue], tuple[str, ...]]:
         p = self.params
         sig = self._signals
         substituted: list[str] = []
         inputs: dict[str, SiValue] = {}
-        if self._usable("engine_speed_rad_s", t_ns, faults, ENGINE_FAULTS) and self._usable(
-            "bmep_Pa", t_ns, faults, ENGINE_FAULTS
+        if self._usable("engine_speed_rad_s", t_ns, faults, _ENGINE) and self._usable(
+            "bmep_Pa", t_ns, faults, _ENGINE
         ):
             inputs["engine_speed_rad_s"] = sig["engine_speed_rad_s"].value
             inputs["bmep_Pa"] = sig["bmep_Pa"].value
@@ -509,18 +437,18 @@ class Supervisor:
             inputs["bmep_Pa"] = p.fallback_bmep_Pa
             inputs["engine_running"] = True
             substituted += ["engine_speed_rad_s", "bmep_Pa", "engine_running"]
-        if self._usable("vehicle_speed_m_s", t_ns, faults, VEHICLE_SPEED_FAULTS):
+        if self._usable("vehicle_speed_m_s", t_ns, faults, _VEHICLE_SPEED):
             inputs["vehicle_speed_m_s"] = sig["vehicle_speed_m_s"].value
         else:
             inputs["vehicle_speed_m_s"] = 0.0
             substituted.append("vehicle_speed_m_s")
-        if self._usable("temp_ambient_K", t_ns, faults, AMBIENT_FAULTS):
+        if self._usable("temp_ambient_K", t_ns, faults, _AMBIENT):
             inputs["temp_ambient_K"] = sig["temp_ambient_K"].value
         else:
             inputs["temp_ambient_K"] = self._held_ambient_K(t_ns)
             substituted.append("temp_ambient_K")
         for name, substitute in (("coolant_pump_duty", None), ("fan_duty", 0.0)):
-            if self._usable(name, t_ns, faults, COOLANT_DATA_FAULTS):
+            if self._usable(name, t_ns, faults, _COOLANT_DATA):
                 inputs[name] = sig[name].value
             else:
                 inputs[name] = substitute
