@@ -19,7 +19,9 @@ SUBCOMMANDS: dict[str, str] = {
     "run": "run",
     "vehicle": "vehicle",
     "demo": "demo",
+    "state": "state",
     "import": "import_",
+    "replay": "replay",
     # further subcommands: one line each, "name": "module under vtms_ecu.cli"
 }
 
