@@ -5,8 +5,9 @@ capacities, convection; a fixed seed) driven through a WLTC with its hybrid engi
 a 10-minute soak with the engine and the mechanical pump standing, a motorway stretch and a
 second soak. The estimator is the nominal model, run open loop and with the Kalman filter fed
 by the truth's engine-out coolant plus sensor noise, rounded to the DBC's 0.1 K; then again
-with a deliberately wrong model parameter (the wall heat 30 % low). Figures: RMS and maximum
-errors of the valve-bridge and stagnant-coolant temperatures, and the filter's cost per tick.
+with a deliberately wrong model parameter (the wall heat 30 % low); the filter also without its
+heat-input bias state. Figures: RMS and maximum errors of the valve-bridge and
+stagnant-coolant temperatures, and the filter's cost per tick.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from vtms_ecu.cycles import load_cycle
 from vtms_ecu.model.driver import drive
 from vtms_ecu.model.linalg import FloatArray
 from vtms_ecu.model.network import Inputs, Model, State
-from vtms_ecu.model.observer import Observer
+from vtms_ecu.model.observer import Observer, ObserverParams
 from vtms_ecu.model.params import ENGINE_OUTLET, HEAD_JACKET, VALVE_BRIDGE, ThermalParams
 from vtms_ecu.vehicle import load_vehicle
 
@@ -118,12 +119,16 @@ def _truth(model: Model, inputs: list[Inputs], dt: float) -> FloatArray:
 
 
 def _estimate(
-    model: Model, inputs: list[Inputs], dt: float, measured: FloatArray | None
+    model: Model,
+    inputs: list[Inputs],
+    dt: float,
+    measured: FloatArray | None,
+    params: ObserverParams | None = None,
 ) -> tuple[FloatArray, float]:
     """Temperatures along the run (open loop if ``measured`` is None); seconds per step."""
     state = State.uniform(AMBIENT_K)
     out = np.empty((len(inputs), 12))
-    observer = Observer(model) if measured is not None else None
+    observer = Observer(model, params) if measured is not None else None
     start = time.perf_counter()
     for k, u in enumerate(inputs):
         if observer is None:
@@ -164,10 +169,17 @@ def run(quick: bool) -> Report:
         model = Model(params)
         open_loop, _ = _estimate(model, inputs, dt, None)
         closed, per_step = _estimate(model, inputs, dt, measured)
+        no_bias, _ = _estimate(
+            model, inputs, dt, measured, ObserverParams(estimate_heat_bias=False)
+        )
         if label == "nominal":
             cost = per_step
         for node, name in ((VALVE_BRIDGE, "valve_bridge"), (HEAD_JACKET, "stagnant_coolant")):
-            for how, est in (("open_loop", open_loop), ("observer", closed)):
+            for how, est in (
+                ("open_loop", open_loop),
+                ("observer", closed),
+                ("observer_no_heat_bias", no_bias),
+            ):
                 rms, worst = _errors(est, truth, node, judged)
                 results[f"{label}_{name}_{how}_rms_K"] = rms
                 results[f"{label}_{name}_{how}_max_K"] = worst
