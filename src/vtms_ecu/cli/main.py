@@ -16,11 +16,12 @@ from vtms_ecu.errors import VtmsError
 SUBCOMMANDS: dict[str, str] = {
     "simulate": "simulate",
     "bench": "bench",
-    "state": "state",
-    "import": "import_",
     "run": "run",
     "vehicle": "vehicle",
     "demo": "demo",
+    "state": "state",
+    "import": "import_",
+    "replay": "replay",
     # further subcommands: one line each, "name": "module under vtms_ecu.cli"
 }
 
