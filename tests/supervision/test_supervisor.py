@@ -180,6 +180,34 @@ def test_engine_speed_without_engine_running_is_implausible(harness: Harness) ->
     assert not harness.last.faults & F.INPUT_COMBINATION_IMPLAUSIBLE
 
 
+def test_an_engine_coasting_to_rest_after_a_stop_is_plausible(harness: Harness) -> None:
+    # A hybrid stops its engine at ~1400 rpm: EngineRunning drops at once while the crankshaft
+    # runs down (here 12 000 rpm/s, 20 ms frames) with no load; the mode must not degrade.
+    rpm = math.pi / 30.0
+    harness.values["EngineData"].update(engine_speed_rad_s=1400 * rpm, bmep_Pa=4.0e5)
+    warm(harness)
+    harness.values["EngineData"].update(engine_running=False, bmep_Pa=0.0)
+    speed = 1400 * rpm
+    while speed > 0.0:
+        speed = max(0.0, speed - 240 * rpm)
+        harness.values["EngineData"]["engine_speed_rad_s"] = speed
+        harness.run(0.02)
+    harness.run(3.0)
+    assert all(v.mode is ServiceMode.NORMAL for v in harness.history[-160:])
+    assert not any(v.faults for v in harness.history[-160:])
+
+
+def test_a_speed_that_stays_up_after_the_stop_is_still_implausible(harness: Harness) -> None:
+    rpm = math.pi / 30.0
+    harness.values["EngineData"].update(engine_speed_rad_s=1400 * rpm, bmep_Pa=0.0)
+    warm(harness)
+    harness.values["EngineData"]["engine_running"] = False
+    for k in range(150):  # falls, but far too slowly to be a run-down: 2 rpm per frame
+        harness.values["EngineData"]["engine_speed_rad_s"] = (1400 - 2 * k) * rpm
+        harness.run(0.02)
+    assert harness.last.faults & F.INPUT_COMBINATION_IMPLAUSIBLE
+
+
 def test_a_stopped_engine_is_plausible(harness: Harness) -> None:
     warm(harness)
     harness.values["EngineData"].update(engine_speed_rad_s=0.0, bmep_Pa=0.0, engine_running=False)

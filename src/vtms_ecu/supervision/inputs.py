@@ -119,6 +119,10 @@ class SupervisionParams:
     running_min_speed_rad_s: float = 100.0 * _RPM
     stopped_max_speed_rad_s: float = 700.0 * _RPM
     stopped_max_bmep_Pa: float = 2.0e5
+    # An engine that has just stopped coasts to rest: above the stopped limit with
+    # EngineRunning = 0 is plausible for this long while the speed falls and no load is reported
+    # (a crankshaft runs down from idle or a hybrid's 1400 rpm stop in well under a second).
+    spin_down_max_s: float = 1.0
     # Frozen coolant sensor: < 0.5 K of span over 120 s while the model, with coolant flowing,
     # moves by more than 10 K.
     frozen_window_s: float = 120.0
@@ -135,6 +139,8 @@ class CombinationCheck:
         self._p = p
         self._debounce = Debounce(ns, ns)
         self._suspect = False
+        self._prev_speed: float | None = None
+        self._stopped_ns: int | None = None  # first frame of the current EngineRunning = 0 run
 
     @property
     def active(self) -> bool:
@@ -152,8 +158,18 @@ class CombinationCheck:
             return self._debounce.active
         if running:
             bad = speed < p.running_min_speed_rad_s
+            self._stopped_ns = None
         else:
-            bad = speed > p.stopped_max_speed_rad_s or bmep > p.stopped_max_bmep_Pa
+            if self._stopped_ns is None:
+                self._stopped_ns = t_ns
+            coasting = (
+                self._prev_speed is not None
+                and speed < self._prev_speed
+                and t_ns - self._stopped_ns <= round(p.spin_down_max_s * 1e9)
+            )
+            too_fast = speed > p.stopped_max_speed_rad_s and not coasting
+            bad = too_fast or bmep > p.stopped_max_bmep_Pa
+        self._prev_speed = speed
         self._suspect = bad
         return self._debounce.update(t_ns, bad)
 
