@@ -16,6 +16,7 @@ from vtms_ecu.errors import VtmsError
 SUBCOMMANDS: dict[str, str] = {
     "simulate": "simulate",
     "bench": "bench",
+    "calibrate": "calibrate",
     # further subcommands: one line each, "name": "module under vtms_ecu.cli"
 }
 

@@ -1,0 +1,167 @@
+"""Measured recordings for calibration: boundary signals plus measured temperature channels.
+
+A recording is read from a table in the `generic` columns (CSV or Parquet):
+
+    time_s, engine_speed_rpm, bmep_bar, vehicle_speed_kmh, ambient_temp_degC
+    optional: engine_running, coolant_pump_duty_pct, fan_duty_pct
+    measured: coolant_engine_out_degC, coolant_radiator_out_degC, oil_temp_degC
+
+Units are converted to SI here, once (STYLE.md 2). Other import presets (OBD logs, CAN logs
+decoded with the DBC) produce the same columns through `vtms_ecu.replay` when it is available.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vtms_ecu.errors import DataError
+from vtms_ecu.model.linalg import FloatArray
+from vtms_ecu.model.simulate import Trace
+
+ZERO_DEGC_K = 273.15
+RPM = 2.0 * np.pi / 60.0
+KMH = 1.0 / 3.6
+
+REQUIRED = ("time_s", "engine_speed_rpm", "bmep_bar", "vehicle_speed_kmh", "ambient_temp_degC")
+OPTIONAL = ("engine_running", "coolant_pump_duty_pct", "fan_duty_pct")
+
+# Measured channel -> model node it is compared with.
+CHANNELS: dict[str, str] = {
+    "coolant_engine_out_degC": "engine_outlet",
+    "coolant_radiator_out_degC": "radiator",
+    "oil_temp_degC": "oil",
+}
+
+
+@dataclass(frozen=True)
+class Recording:
+    """One measured trip: the model's boundary signals and the measured channels [K]."""
+
+    name: str
+    trace: Trace
+    measured_K: dict[str, FloatArray]  # channel -> values at trace.time_s (NaN: missing)
+    signals: dict[str, FloatArray] = field(default_factory=dict)  # every numeric column
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.trace.time_s[-1] - self.trace.time_s[0])
+
+    @property
+    def initial_K(self) -> float:
+        """Soak temperature: the first valid engine-out coolant reading (else ambient)."""
+        m = self.measured_K.get("coolant_engine_out_degC")
+        if m is not None:
+            ok = np.flatnonzero(np.isfinite(m))
+            if ok.size:
+                return float(m[ok[0]])
+        return float(self.trace.temp_ambient_K[0])
+
+    def window(self, t0_s: float, t1_s: float, name: str | None = None) -> Recording:
+        """The part of the recording between two times (relative to its start)."""
+        t = self.trace.time_s - self.trace.time_s[0]
+        sel = (t >= t0_s) & (t <= t1_s)
+        if sel.sum() < 2:
+            raise DataError(f"{self.name}: window {t0_s}..{t1_s} s holds fewer than 2 samples")
+        tr = self.trace
+        trace = Trace(
+            time_s=tr.time_s[sel],
+            engine_speed_rad_s=tr.engine_speed_rad_s[sel],
+            bmep_Pa=tr.bmep_Pa[sel],
+            vehicle_speed_m_s=tr.vehicle_speed_m_s[sel],
+            engine_running=tr.engine_running[sel],
+            temp_ambient_K=tr.temp_ambient_K[sel],
+            coolant_pump_duty=None if tr.coolant_pump_duty is None else tr.coolant_pump_duty[sel],
+            fan_duty=None if tr.fan_duty is None else tr.fan_duty[sel],
+        )
+        return Recording(
+            name or f"{self.name}[{t0_s:g}-{t1_s:g}s]",
+            trace,
+            {k: v[sel] for k, v in self.measured_K.items()},
+            {k: v[sel] for k, v in self.signals.items()},
+        )
+
+
+def recording_from_frame(df: Any, name: str) -> Recording:
+    """A recording from a pandas DataFrame in the generic columns."""
+    missing = [c for c in REQUIRED if c not in df.columns]
+    if missing:
+        raise DataError(f"{name}: missing column(s) {', '.join(missing)}")
+    if not any(c in df.columns for c in CHANNELS):
+        raise DataError(f"{name}: no measured channel (one of {', '.join(CHANNELS)})")
+    df = df.sort_values("time_s").drop_duplicates("time_s")
+    cols: dict[str, FloatArray] = {}
+    for c in df.columns:
+        try:
+            cols[str(c)] = np.asarray(df[c], dtype=np.float64)
+        except (TypeError, ValueError):
+            continue  # text columns are not signals
+    t = cols["time_s"]
+    if len(t) < 2 or not np.all(np.isfinite(t)):
+        raise DataError(f"{name}: time_s needs at least two finite samples")
+    for c in REQUIRED[1:]:
+        cols[c] = _fill(cols[c], name, c)
+    running = (
+        _fill(cols["engine_running"], name, "engine_running") > 0.5
+        if "engine_running" in cols
+        else cols["engine_speed_rpm"] > 300.0
+    )
+    pump = cols.get("coolant_pump_duty_pct")
+    fan = cols.get("fan_duty_pct")
+    trace = Trace(
+        time_s=t,
+        engine_speed_rad_s=np.where(running, np.maximum(cols["engine_speed_rpm"], 0.0), 0.0) * RPM,
+        bmep_Pa=cols["bmep_bar"] * 1e5,
+        vehicle_speed_m_s=np.maximum(cols["vehicle_speed_kmh"], 0.0) * KMH,
+        engine_running=running,
+        temp_ambient_K=cols["ambient_temp_degC"] + ZERO_DEGC_K,
+        coolant_pump_duty=None if pump is None else pump / 100.0,
+        fan_duty=None if fan is None else fan / 100.0,
+    )
+    measured = {c: cols[c] + ZERO_DEGC_K for c in CHANNELS if c in cols}
+    return Recording(name, trace, measured, cols)
+
+
+def _fill(values: FloatArray, name: str, column: str) -> FloatArray:
+    ok = np.isfinite(values)
+    if not ok.any():
+        raise DataError(f"{name}: column {column} has no valid value")
+    if ok.all():
+        return values
+    idx = np.arange(len(values))
+    return np.interp(idx, idx[ok], values[ok])
+
+
+def read_recording(path: str | Path, preset: str | None = None) -> Recording:
+    """Read a recording: generic CSV/Parquet here; other presets through `vtms_ecu.replay`."""
+    p = Path(path)
+    if not p.is_file():
+        raise DataError(f"{p}: no such file")
+    if preset not in (None, "generic"):
+        return recording_from_frame(_replay_frame(p, preset), p.stem)
+    import pandas as pd
+
+    try:
+        df = pd.read_parquet(p) if p.suffix.lower() in (".parquet", ".pq") else pd.read_csv(p)
+    except (OSError, ValueError) as exc:
+        raise DataError(f"{p}: cannot read ({exc})") from exc
+    if preset is None and not set(REQUIRED) <= set(df.columns):
+        return recording_from_frame(_replay_frame(p, None), p.stem)
+    return recording_from_frame(df, p.stem)
+
+
+def _replay_frame(path: Path, preset: str | None) -> Any:
+    try:
+        from vtms_ecu import replay  # the import presets and log readers
+    except ImportError as exc:
+        raise DataError(
+            f"{path}: not in the generic columns ({', '.join(REQUIRED)}) and no import presets"
+            " are available"
+        ) from exc
+    reader = getattr(replay, "read_recording", None)
+    if reader is None:
+        raise DataError(f"{path}: no import preset reader available")
+    return reader(path, preset)

@@ -1,0 +1,361 @@
+"""Bounded nonlinear least squares of the model against recordings, in the thesis's order.
+
+The model is the product's own (`Model.step` through `simulate`), so what is fitted is what
+the daemon runs. Residuals are model minus measurement on a coarse grid (`spacing_s`): the
+measured channels are slow, and a coarse grid keeps the Jacobian cheap without losing
+information. Stages (thesis ch. 3.3): the warm-up before the thermostat opens fits the heat
+distribution, the hot part the heat rejection to ambient, then the thermostat; a last joint
+pass over all parameters gives the uncertainties and correlations from its Jacobian.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from vtms_ecu.calibration import parameters as cp
+from vtms_ecu.calibration.data import CHANNELS, Recording
+from vtms_ecu.model.effects import Effect, with_effects
+from vtms_ecu.model.linalg import FloatArray
+from vtms_ecu.model.network import Model, State
+from vtms_ecu.model.params import NODES, ThermalParams
+from vtms_ecu.model.simulate import Result, simulate
+
+log = logging.getLogger(__name__)
+
+WARMUP_MARGIN_K = 4.0
+PRIOR_NOISE_K = 0.05  # sensor noise of a good coolant sensor, scale of the prior residuals
+PRIOR_LOG_SIGMA = math.log(2.0)  # a multiplier's prior spread: a factor of two
+PRIOR_SHIFT_SIGMA = {"mass_shift": 0.2, "thermostat_offset_K": 5.0}
+
+
+def _prior(x: FloatArray, names: Sequence[str]) -> FloatArray:
+    out = np.empty(len(names))
+    for i, n in enumerate(names):
+        if n in PRIOR_SHIFT_SIGMA:
+            out[i] = x[i] / PRIOR_SHIFT_SIGMA[n]
+        else:
+            out[i] = math.log(max(x[i], 1e-9)) / PRIOR_LOG_SIGMA
+    return out  # warm-up ends this far below the thermostat's first opening point
+
+
+@dataclass(frozen=True)
+class Setup:
+    """What every simulation of a calibration shares."""
+
+    base: ThermalParams  # the vehicle file's parameters, without effects
+    solid_cp: tuple[float, ...] | None = None
+    dt_s: float = 2.0
+    spacing_s: float = 10.0
+    channels: tuple[str, ...] = ("coolant_engine_out_degC",)
+    progress: Callable[[str], None] | None = None
+
+    @property
+    def opening_start_K(self) -> float:
+        th = self.base.thermostat
+        closed = [t for t, o in zip(th.heating_temps_K, th.heating_opening, strict=True) if o <= 0]
+        return closed[-1] if closed else th.heating_temps_K[0]
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A model variant: the calibration values plus effect classes with their values."""
+
+    values: dict[str, float]
+    effects: tuple[Effect, ...] = ()
+
+    def params(self, setup: Setup) -> ThermalParams:
+        applied = cp.apply(setup.base, self.values, setup.solid_cp)
+        return with_effects(applied, self.effects)
+
+
+@dataclass(frozen=True)
+class Prediction:
+    recording: Recording
+    result: Result
+    model_K: dict[str, FloatArray]  # channel -> model at the recording's times (as measured)
+
+
+def predict(
+    setup: Setup, cand: Candidate, rec: Recording, model: Model | None = None
+) -> Prediction:
+    """Run the model over a recording from a soaked start at the first coolant reading."""
+    model = model or Model(cand.params(setup))
+    state = State.uniform(rec.initial_K)
+    result = simulate(model, rec.trace, setup.dt_s, state)
+    t = rec.trace.time_s
+    out: dict[str, FloatArray] = {}
+    for ch, node in CHANNELS.items():
+        if ch not in rec.measured_K:
+            continue
+        temp = np.interp(t, result.time_s, result.node(node))
+        for e in cand.effects:
+            if e.filters_measurement and e.acts_on == node:
+                temp = e.measure(t, temp, e.values)
+        out[ch] = temp
+    return Prediction(rec, result, out)
+
+
+def predict_all(setup: Setup, cand: Candidate, recs: Sequence[Recording]) -> list[Prediction]:
+    model = Model(cand.params(setup))
+    return [predict(setup, cand, r, model) for r in recs]
+
+
+def metrics(preds: Sequence[Prediction], channels: Sequence[str]) -> dict[str, dict[str, float]]:
+    """rmse_K, mae_K, max_abs_K and samples per channel over all valid measured samples."""
+    out: dict[str, dict[str, float]] = {}
+    for ch in channels:
+        errs = [(p.model_K[ch] - p.recording.measured_K[ch]) for p in preds if ch in p.model_K]
+        e = np.concatenate(errs) if errs else np.empty(0)
+        e = e[np.isfinite(e)]
+        if e.size == 0:
+            continue
+        out[ch] = {
+            "rmse_K": float(np.sqrt(np.mean(e * e))),
+            "mae_K": float(np.mean(np.abs(e))),
+            "max_abs_K": float(np.max(np.abs(e))),
+            "samples": int(e.size),
+        }
+    return out
+
+
+def time_to_K(time_s: FloatArray, temp_K: FloatArray, level_K: float) -> float | None:
+    """Time from the start until a channel first reaches a level (None: never)."""
+    hit = np.flatnonzero(np.asarray(temp_K) >= level_K)
+    return float(time_s[hit[0]] - time_s[0]) if hit.size else None
+
+
+# --- the stages ------------------------------------------------------------------------------
+
+
+@dataclass
+class FitResult:
+    values: dict[str, float]
+    fitted: tuple[str, ...]
+    cost: float
+    rmse_K: float
+    uncertainty: dict[str, float] = field(default_factory=dict)
+    correlation: dict[str, dict[str, float]] = field(default_factory=dict)
+    evaluations: int = 0
+
+
+def _grid_masks(
+    setup: Setup, recs: Sequence[Recording], stage: str
+) -> list[tuple[Recording, FloatArray, dict[str, np.ndarray]]]:
+    """Per recording: the part to simulate, the fit grid and the samples of the stage."""
+    out = []
+    limit = setup.opening_start_K - WARMUP_MARGIN_K
+    for rec in recs:
+        t = rec.trace.time_s
+        coolant = rec.measured_K.get("coolant_engine_out_degC")
+        grid = np.arange(t[0], t[-1] + 1e-9, setup.spacing_s)
+        warm_end = t[-1]
+        if coolant is not None:
+            hot = np.flatnonzero(np.nan_to_num(coolant, nan=-1.0) >= limit)
+            warm_end = t[hot[0]] if hot.size else t[-1]
+        if stage == "warmup":
+            if warm_end - t[0] < 120.0:  # a warm restart: no warm-up to learn from
+                continue
+            sel_t = grid <= warm_end
+            use = rec.window(0.0, float(warm_end - t[0]) + setup.spacing_s, rec.name)
+        else:
+            sel_t = grid > warm_end if stage == "hot" else np.ones(grid.shape, dtype=bool)
+            use = rec
+            if not sel_t.any():
+                continue
+        masks = {}
+        for ch in setup.channels:
+            m = rec.measured_K.get(ch)
+            if m is None:
+                continue
+            val = np.interp(grid, t, np.nan_to_num(m, nan=np.nan))
+            masks[ch] = sel_t & np.isfinite(val)
+        out.append((use, grid, masks))
+    return out
+
+
+def _residual_fn(
+    setup: Setup,
+    recs: Sequence[Recording],
+    stage: str,
+    names: Sequence[str],
+    fixed: Mapping[str, float],
+    fixed_effects: Sequence[Effect],
+    fitted_effects: Sequence[tuple[type[Effect], int, int]],
+) -> tuple[Callable[[FloatArray], FloatArray], int, list[int]]:
+    """Residuals on the stage's grid as a function of the fitted vector; also its size."""
+    plan = []
+    for use, grid, masks in _grid_masks(setup, recs, stage):
+        meas = {ch: np.interp(grid, use.trace.time_s, use.measured_K[ch]) for ch in masks}
+        plan.append((use, grid, masks, meas))
+    n_res = int(sum(int(m.sum()) for *_, masks, _ in plan for m in masks.values()))
+    n_core = len(names) - sum(k for _, _, k in fitted_effects)
+    counter = [0]
+
+    def fn(x: FloatArray) -> FloatArray:
+        counter[0] += 1
+        values = dict(fixed)
+        values.update(zip(names[:n_core], x[:n_core].tolist(), strict=True))
+        effects = list(fixed_effects)
+        for et, i, k in fitted_effects:
+            effects.append(et(tuple(float(v) for v in x[i : i + k])))
+        cand = Candidate(values, tuple(effects))
+        model = Model(cand.params(setup))
+        res = []
+        for use, grid, masks, meas in plan:
+            pred = predict(setup, cand, use, model)
+            for ch, mask in masks.items():
+                g = np.interp(grid, use.trace.time_s, pred.model_K[ch])
+                res.append((g - meas[ch])[mask])
+        out = np.concatenate(res) if res else np.zeros(0)
+        return np.concatenate([out, prior_weight * _prior(x[:n_core], names[:n_core])])
+
+    # A weak prior keeps the vehicle file's values unless the data say otherwise (the thesis
+    # changes the most reliable data last): a factor of two away from the file costs as much
+    # as the measurement noise over the whole fit.
+    prior_weight = PRIOR_NOISE_K * math.sqrt(max(n_res, 1))
+    return fn, n_res, counter
+
+
+def fit(
+    setup: Setup,
+    recs: Sequence[Recording],
+    stage: str,
+    names: Sequence[str],
+    start: Mapping[str, float],
+    effects: Sequence[Effect] = (),
+    fit_effects: bool = False,
+    starts: int = 1,
+    max_nfev: int = 40,
+    seed: int = 0,
+) -> FitResult:
+    """Fit `names` (and the effects' parameters if `fit_effects`) with the rest at `start`."""
+    names = list(names)
+    lo = [cp.BY_NAME[n].lo for n in names]
+    hi = [cp.BY_NAME[n].hi for n in names]
+    x0 = [float(start[n]) for n in names]
+    scale = [max(1.0, abs(cp.BY_NAME[n].hi - cp.BY_NAME[n].lo) / 10.0) for n in names]
+    fitted: list[tuple[type[Effect], int, int]] = []
+    fixed_effects = list(effects)
+    if fit_effects:
+        for e in effects:
+            fitted.append((type(e), len(names), len(e.parameters)))
+            for p, v in zip(e.parameters, e.values, strict=True):
+                names.append(f"{e.name}.{p.name}")
+                lo.append(p.lo)
+                hi.append(p.hi)
+                x0.append(v)
+                scale.append(p.scale)
+        fixed_effects = []
+    if not names:
+        return FitResult(dict(start), (), 0.0, math.nan)
+    fixed = {k: v for k, v in start.items() if k not in names}
+    fn, n_res, counter = _residual_fn(setup, recs, stage, names, fixed, fixed_effects, fitted)
+    if n_res < len(names) + 2:
+        log.info("stage %s: %d residual samples, not enough to fit; skipped", stage, n_res)
+        return FitResult(dict(start), (), 0.0, math.nan)
+    lo_a, hi_a = np.array(lo), np.array(hi)
+    rng = np.random.default_rng(seed)
+    trials = [np.clip(np.array(x0), lo_a, hi_a)]
+    for _ in range(starts - 1):
+        # Multi-start: log-uniform around the start for multipliers, uniform for shifts.
+        u = rng.uniform(-1.0, 1.0, len(names))
+        x = np.array(x0) * np.exp(0.6 * u)
+        shift = lo_a < 0
+        x[shift] = np.array(x0)[shift] + 0.3 * u[shift] * (hi_a - lo_a)[shift]
+        trials.append(np.clip(x, lo_a + 1e-9, hi_a - 1e-9))
+    best = None
+    for x_init in trials:
+        sol = least_squares(
+            fn,
+            x_init,
+            bounds=(lo_a, hi_a),
+            x_scale=np.array(scale),
+            diff_step=1e-2,
+            max_nfev=max_nfev,
+            xtol=1e-4,
+            ftol=1e-5,
+        )
+        if best is None or sol.cost < best.cost:
+            best = sol
+    assert best is not None
+    values = dict(start)
+    values.update(zip(names, best.x.tolist(), strict=True))
+    rmse = float(np.sqrt(np.mean(best.fun[:n_res] ** 2)))
+    unc, corr = _uncertainty(best.jac, best.fun, names)
+    if setup.progress:
+        setup.progress(f"{stage}: rmse {rmse:.3f} K after {counter[0]} runs")
+    return FitResult(values, tuple(names), float(best.cost), rmse, unc, corr, counter[0])
+
+
+def _uncertainty(
+    jac: FloatArray, fun: FloatArray, names: Sequence[str]
+) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
+    """1-sigma from the Gauss-Newton covariance s^2 (J^T J)^-1; residuals taken as white.
+
+    Residuals of slow temperatures are correlated in time, so these are lower bounds; the
+    correlations show which parameters the data cannot tell apart.
+    """
+    m, n = jac.shape
+    if m <= n:
+        return {}, {}
+    s2 = float(fun @ fun) / (m - n)
+    jtj = jac.T @ jac
+    cov = np.linalg.pinv(jtj) * s2
+    sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(sig, sig)
+    unc = {k: float(s) for k, s in zip(names, sig, strict=True)}
+    cor = {
+        a: {b: (float(corr[i, j]) if np.isfinite(corr[i, j]) else 0.0) for j, b in enumerate(names)}
+        for i, a in enumerate(names)
+    }
+    return unc, cor
+
+
+def stage_names(stage: str) -> tuple[str, ...]:
+    return tuple(p.name for p in cp.PARAMETERS if p.stage == stage)
+
+
+def calibrate_staged(
+    setup: Setup,
+    recs: Sequence[Recording],
+    start: Mapping[str, float] | None = None,
+    effects: Sequence[Effect] = (),
+    starts: int = 3,
+    max_nfev: int = 30,
+) -> tuple[dict[str, float], list[FitResult]]:
+    """Warm-up, hot, thermostat, then all parameters jointly (with the effects' parameters)."""
+    values = dict(start or cp.defaults())
+    stages = []
+    eff = tuple(effects)
+    for stage, n_starts in (("warmup", starts), ("hot", 1), ("thermostat", 1)):
+        r = fit(setup, recs, stage, stage_names(stage), values, eff, False, n_starts, max_nfev)
+        values = {k: v for k, v in r.values.items() if k in cp.BY_NAME}
+        stages.append(r)
+    final = fit(setup, recs, "all", [p.name for p in cp.PARAMETERS], values, eff, True, 1, max_nfev)
+    stages.append(final)
+    return final.values, stages
+
+
+def split_values(
+    values: Mapping[str, float], effects: Sequence[Effect]
+) -> tuple[dict[str, float], tuple[Effect, ...]]:
+    """Core values and the effects rebuilt from 'effect.param' keys of a fit."""
+    core = {k: v for k, v in values.items() if k in cp.BY_NAME}
+    out = []
+    for e in effects:
+        vals = tuple(
+            float(values.get(f"{e.name}.{p.name}", v))
+            for p, v in zip(e.parameters, e.values, strict=True)
+        )
+        out.append(type(e)(vals))
+    return core, tuple(out)
+
+
+NODE_NAMES = NODES

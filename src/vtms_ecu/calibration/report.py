@@ -1,0 +1,214 @@
+"""The calibration report: report.json, report.md and PNG plots in one directory."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vtms_ecu.calibration import fit as ft
+from vtms_ecu.calibration.data import Recording
+from vtms_ecu.calibration.loop import LoopResult
+
+ZERO_DEGC_K = 273.15
+WARM_LEVEL_K = ZERO_DEGC_K + 80.0
+
+
+def _round(x: Any) -> Any:
+    if isinstance(x, float):
+        return round(x, 5)
+    if isinstance(x, dict):
+        return {k: _round(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_round(v) for v in x]
+    return x
+
+
+def role_metrics(
+    setup: ft.Setup, cand: ft.Candidate, cal: Sequence[Recording], val: Sequence[Recording]
+) -> tuple[dict[str, Any], dict[str, list[ft.Prediction]]]:
+    preds = {"calibration": ft.predict_all(setup, cand, cal),
+             "validation": ft.predict_all(setup, cand, val)}  # fmt: skip
+    out: dict[str, Any] = {}
+    for role, ps in preds.items():
+        chans = sorted({c for p in ps for c in p.model_K})
+        out[role] = ft.metrics(ps, chans)
+    return out, preds
+
+
+def warm_up_times(preds: Sequence[ft.Prediction]) -> list[dict[str, Any]]:
+    """Time to reach 80 degC at the engine outlet, measured and model, per recording."""
+    out = []
+    for p in preds:
+        ch = "coolant_engine_out_degC"
+        if ch not in p.model_K:
+            continue
+        t = p.recording.trace.time_s
+        meas = ft.time_to_K(t, np.nan_to_num(p.recording.measured_K[ch], nan=0.0), WARM_LEVEL_K)
+        model = ft.time_to_K(t, p.model_K[ch], WARM_LEVEL_K)
+        out.append({
+            "recording": p.recording.name,
+            "measured_s": meas,
+            "model_s": model,
+            "error_s": None if meas is None or model is None else model - meas,
+        })  # fmt: skip
+    return out
+
+
+def build_report(
+    setup: ft.Setup,
+    lr: LoopResult,
+    cal: Sequence[Recording],
+    val: Sequence[Recording],
+    vehicle_file: str,
+) -> tuple[dict[str, Any], dict[str, dict[str, list[ft.Prediction]]]]:
+    base_m, base_p = role_metrics(setup, lr.baseline, cal, val)
+    fin_m, fin_p = role_metrics(setup, lr.final, cal, val)
+    final_fit = lr.final_fit
+    report: dict[str, Any] = {
+        "channels": list(setup.channels),
+        "datasets": {"calibration": [r.name for r in cal], "validation": [r.name for r in val]},
+        "baseline": {
+            "parameters": lr.baseline.values,
+            "uncertainty": lr.baseline_stages[-1].uncertainty,
+            "correlation": lr.baseline_stages[-1].correlation,
+            "stages": [
+                {"stage": s, "fitted": list(r.fitted), "rmse_K": r.rmse_K, "runs": r.evaluations}
+                for s, r in zip(
+                    ("warmup", "hot", "thermostat", "all"), lr.baseline_stages, strict=False
+                )
+            ],
+            "metrics": base_m,
+            "warm_up_80C": warm_up_times(base_p["validation"]),
+        },
+        "final": {
+            "parameters": {
+                **lr.final.values,
+                **{f"{e.name}.{k}": v for e in lr.final.effects for k, v in e.as_dict().items()},
+            },
+            "uncertainty": final_fit.uncertainty if final_fit else {},
+            "metrics": fin_m,
+            "warm_up_80C": warm_up_times(fin_p["validation"]),
+        },
+        "suspects": [s.as_dict() for s in lr.suspects[:15]],
+        "effect_support": lr.support,
+        "effects_tested": lr.tested,
+        "effects_added": [
+            {
+                "name": e.name,
+                "depends_on": list(e.depends_on),
+                "acts_on": e.acts_on,
+                "parameters": e.as_dict(),
+            }
+            for e in lr.final.effects
+        ],
+        "vehicle_file": vehicle_file,
+        "settings": {"dt_s": setup.dt_s, "grid_s": setup.spacing_s},
+    }
+    return _round(report), {"baseline": base_p, "final": fin_p}
+
+
+def write_markdown(path: Path, rep: dict[str, Any]) -> None:
+    lines = ["# Calibration report", ""]
+    lines += [f"- calibration data: {', '.join(rep['datasets']['calibration'])}",
+              f"- validation data: {', '.join(rep['datasets']['validation'])}",
+              f"- channels: {', '.join(rep['channels'])}",
+              f"- vehicle file written: `{rep['vehicle_file']}`", ""]  # fmt: skip
+    lines += ["## Before and after", "",
+              "| role | channel | baseline RMSE [K] | final RMSE [K] | baseline max [K] "
+              "| final max [K] |", "|---|---|---|---|---|---|"]  # fmt: skip
+    for role in ("calibration", "validation"):
+        for ch, m in rep["baseline"]["metrics"].get(role, {}).items():
+            f = rep["final"]["metrics"][role].get(ch, {})
+            lines.append(
+                f"| {role} | {ch} | {m['rmse_K']:.2f} | {f.get('rmse_K', float('nan')):.2f} "
+                f"| {m['max_abs_K']:.2f} | {f.get('max_abs_K', float('nan')):.2f} |"
+            )
+    lines += ["", "## Parameters", "", "| parameter | baseline | final | 1-sigma (final) |",
+              "|---|---|---|---|"]  # fmt: skip
+    unc = rep["final"]["uncertainty"]
+    for k, v in rep["final"]["parameters"].items():
+        b = rep["baseline"]["parameters"].get(k)
+        bs = f"{b:.4g}" if isinstance(b, float) else "-"
+        lines.append(f"| {k} | {bs} | {v:.4g} | {unc.get(k, float('nan')):.2g} |")
+    lines += ["", "## Suspects (residual of the baseline vs signals)", "",
+              "| signal | corr. residual | corr. implied heat flow |", "|---|---|---|"]  # fmt: skip
+    for s in rep["suspects"][:10]:
+        lines.append(f"| {s['signal']} | {s['correlation']:+.2f} | "
+                     f"{s['heat_flow_correlation']:+.2f} |")  # fmt: skip
+    lines += ["", "## Effects tested", "",
+              "| round | effect | validation RMSE [K] | score | accepted |",
+              "|---|---|---|---|---|"]  # fmt: skip
+    for t in rep["effects_tested"]:
+        lines.append(f"| {t['round']} | {t['name']} | {t['validation_rmse_K']:.3f} | "
+                     f"{t['score']:+.1f} | {'yes' if t['accepted'] else ''} |")  # fmt: skip
+    lines += ["", "## Effects added", ""]
+    if not rep["effects_added"]:
+        lines.append("None: no candidate improved the validation data significantly.")
+    for e in rep["effects_added"]:
+        params = ", ".join(f"{k} = {v:.4g}" for k, v in e["parameters"].items())
+        lines.append(f"- **{e['name']}** on {e['acts_on']} (uses {', '.join(e['depends_on'])}):"
+                     f" {params}")  # fmt: skip
+    lines += ["", "Plots: `measured_vs_model.png`, `residual_vs_suspects.png`.", ""]
+    path.write_text("\n".join(lines), encoding="utf-8")
+
+
+def plot_measured_vs_model(path: Path, preds: dict[str, dict[str, list[ft.Prediction]]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = [("calibration", p) for p in preds["baseline"]["calibration"]] + [
+        ("validation", p) for p in preds["baseline"]["validation"]
+    ]
+    finals = preds["final"]["calibration"] + preds["final"]["validation"]
+    fig, axes = plt.subplots(len(runs), 1, figsize=(11, 3.2 * len(runs)), squeeze=False)
+    for ax, (role, p), pf in zip(axes[:, 0], runs, finals, strict=True):
+        t = p.recording.trace.time_s - p.recording.trace.time_s[0]
+        for ch, m in p.recording.measured_K.items():
+            ax.plot(t, m - ZERO_DEGC_K, "k.", ms=1.5, label=f"measured {ch}")
+            ax.plot(t, p.model_K[ch] - ZERO_DEGC_K, "b-", lw=1, label="model before")
+            ax.plot(t, pf.model_K[ch] - ZERO_DEGC_K, "r-", lw=1, label="model after")
+        ax.set_title(f"{role}: {p.recording.name}", fontsize=9)
+        ax.set_ylabel("[°C]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    axes[-1, 0].set_xlabel("time [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_residual_vs_suspects(
+    path: Path, series: dict[str, np.ndarray], suspects: Sequence[str]
+) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [s for s in suspects if s in series][:4]
+    fig, axes = plt.subplots(1, max(len(names), 1), figsize=(4 * max(len(names), 1), 3.5),
+                             squeeze=False)  # fmt: skip
+    for ax, name in zip(axes[0], names, strict=False):
+        ax.plot(series[name], series["residual_K"], ".", ms=2, alpha=0.5)
+        ax.set_xlabel(name, fontsize=8)
+        ax.set_ylabel("residual model - measured [K]", fontsize=8)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def write_all(out_dir: Path, rep: dict[str, Any], preds: Any, series: Any) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "report.json").write_text(json.dumps(rep, indent=2) + "\n", encoding="utf-8")
+    write_markdown(out_dir / "report.md", rep)
+    plot_measured_vs_model(out_dir / "measured_vs_model.png", preds)
+    plot_residual_vs_suspects(
+        out_dir / "residual_vs_suspects.png", series, [s["signal"] for s in rep["suspects"]]
+    )

@@ -1,0 +1,92 @@
+"""`vtms-ecu calibrate`: fit the model to recordings, find what it misses, write a report."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from vtms_ecu.errors import ConfigError, DataError
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser(
+        "calibrate", help="calibrate the model on recordings and search the effect library"
+    )
+    p.add_argument("data", nargs="+", type=Path, help="recordings to calibrate on")
+    p.add_argument("--validate", nargs="+", type=Path, default=[], help="validation recordings")
+    p.add_argument("--vehicle", required=True, type=Path, help="vehicle file to start from")
+    p.add_argument("--out", required=True, type=Path, help="output directory")
+    p.add_argument(
+        "--channels",
+        nargs="+",
+        default=None,
+        help="measured channels to fit (default: every one the data have)",
+    )
+    p.add_argument("--preset", default=None, help="import preset of the recordings (default: auto)")
+    p.add_argument("--dt", type=float, default=2.0, help="model step of the fits [s]")
+    p.add_argument(
+        "--holdout",
+        type=float,
+        default=0.3,
+        help="without --validate: share of each recording held out (its end)",
+    )
+    p.add_argument("--effects", nargs="*", default=None, help="candidate effects (default: all)")
+    p.add_argument("--rounds", type=int, default=3, help="rounds of the effect loop")
+    p.add_argument("--quick", action="store_true", help="fewer optimiser steps (a smoke run)")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from vtms_ecu.calibration.data import CHANNELS
+    from vtms_ecu.calibration.pipeline import calibrate_files
+    from vtms_ecu.model.effects import EFFECTS
+
+    if not 0.1 <= args.dt <= 10.0:
+        raise ConfigError(f"--dt: {args.dt} outside [0.1, 10] s")
+    if args.channels:
+        bad = [c for c in args.channels if c not in CHANNELS]
+        if bad:
+            raise ConfigError(
+                f"--channels: unknown {', '.join(bad)} (known: {', '.join(CHANNELS)})"
+            )
+    if args.effects:
+        bad = [e for e in args.effects if e not in EFFECTS]
+        if bad:
+            raise ConfigError(f"--effects: unknown {', '.join(bad)} (known: {', '.join(EFFECTS)})")
+    if not args.validate and not 0.05 <= args.holdout <= 0.7:
+        raise DataError(f"--holdout: {args.holdout} outside [0.05, 0.7]")
+
+    from tqdm import tqdm
+
+    bar = tqdm(desc="calibrate", unit="step", leave=False)
+
+    def progress(msg: str) -> None:
+        bar.update(1)
+        bar.set_postfix_str(msg[:60])
+
+    rep = calibrate_files(
+        args.data,
+        args.validate,
+        args.vehicle,
+        args.out,
+        channels=args.channels,
+        preset=args.preset,
+        dt_s=args.dt,
+        holdout=args.holdout,
+        effects=args.effects,
+        rounds=args.rounds,
+        quick=args.quick,
+        progress=progress,
+    )
+    bar.close()
+    for role in ("calibration", "validation"):
+        for ch, m in rep["final"]["metrics"].get(role, {}).items():
+            b = rep["baseline"]["metrics"][role][ch]
+            print(
+                f"{role:11s} {ch:26s} rmse {b['rmse_K']:.2f} -> {m['rmse_K']:.2f} K,"
+                f" max {b['max_abs_K']:.2f} -> {m['max_abs_K']:.2f} K"
+            )
+    added = ", ".join(e["name"] for e in rep["effects_added"]) or "none"
+    print(f"effects added: {added}")
+    print(f"wrote {args.out / 'report.json'}, {args.out / 'report.md'}, {rep['vehicle_file']}")
+    return 0
