@@ -135,33 +135,34 @@ def _fill(values: FloatArray, name: str, column: str) -> FloatArray:
     return np.interp(idx, idx[ok], values[ok])
 
 
-def read_recording(path: str | Path, preset: str | None = None) -> Recording:
-    """Read a recording: generic CSV/Parquet here; other presets through `vtms_ecu.replay`."""
+def sniff_preset(path: Path) -> str:
+    """The import preset of a table from its header line."""
+    try:
+        with path.open("rb") as fh:
+            head = fh.readline(4096).decode("utf-8", errors="replace")
+    except OSError as exc:
+        raise DataError(f"{path}: cannot read ({exc.strerror or exc})") from exc
+    if "ENGINE_RUN_TINE" in head or "ENGINE_RPM" in head:
+        return "carobd"
+    if "Engine Coolant Temperature" in head:
+        return "kit-seat-leon"
+    return "generic"
+
+
+def read_recording(
+    path: str | Path, preset: str | None = None, vehicle: Any = None, **options: float
+) -> Recording:
+    """Read a table (CSV/Parquet) through the import presets into a recording.
+
+    `preset` None sniffs the header: the carobd and KIT Seat Leon OBD logs, else `generic`.
+    The OBD presets estimate BMEP through `vehicle` (see `vtms_ecu.recordings`).
+    """
+    from vtms_ecu.recordings import read_recording as read_table
+
     p = Path(path)
     if not p.is_file():
         raise DataError(f"{p}: no such file")
-    if preset not in (None, "generic"):
-        return recording_from_frame(_replay_frame(p, preset), p.stem)
-    import pandas as pd
-
-    try:
-        df = pd.read_parquet(p) if p.suffix.lower() in (".parquet", ".pq") else pd.read_csv(p)
-    except (OSError, ValueError) as exc:
-        raise DataError(f"{p}: cannot read ({exc})") from exc
-    if preset is None and not set(REQUIRED) <= set(df.columns):
-        return recording_from_frame(_replay_frame(p, None), p.stem)
+    if preset is None:
+        preset = "generic" if p.suffix.lower() in (".parquet", ".pq") else sniff_preset(p)
+    df = read_table(p, preset, vehicle, **options)
     return recording_from_frame(df, p.stem)
-
-
-def _replay_frame(path: Path, preset: str | None) -> Any:
-    try:
-        from vtms_ecu import replay  # the import presets and log readers
-    except ImportError as exc:
-        raise DataError(
-            f"{path}: not in the generic columns ({', '.join(REQUIRED)}) and no import presets"
-            " are available"
-        ) from exc
-    reader = getattr(replay, "read_recording", None)
-    if reader is None:
-        raise DataError(f"{path}: no import preset reader available")
-    return reader(path, preset)

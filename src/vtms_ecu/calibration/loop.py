@@ -110,12 +110,21 @@ def run_loop(
             score = n_eff * math.log(max(rmse, 1e-6) ** 2 / max(now, 1e-6) ** 2) + k * math.log(
                 n_eff
             )
-            significant = score < 0 and rmse <= now * (1 - MIN_GAIN) and now - rmse >= MIN_GAIN_K
+            # The candidate nests the current model: a fit that does not lower the
+            # calibration residual has not found the effect, whatever validation says.
+            fits_better = r.rmse_K <= r0.rmse_K * (1 - MIN_GAIN / 2)
+            significant = (
+                fits_better
+                and score < 0
+                and rmse <= now * (1 - MIN_GAIN)
+                and now - rmse >= MIN_GAIN_K
+            )
             row: dict[str, object] = {
                 "round": rnd,
                 "name": name,
                 "depends_on": list(EFFECTS[name].depends_on),
                 "validation_rmse_K": round(rmse, 4),
+                "calibration_rmse_K": round(r.rmse_K, 4),
                 "score": round(score, 3),
                 "significant": significant,
                 "accepted": False,

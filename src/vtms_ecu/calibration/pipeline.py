@@ -106,9 +106,10 @@ def calibrate_files(
     quick: bool = False,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    cal = [read_recording(p, preset) for p in data]
+    vehicle = load_vehicle(vehicle_path)
+    cal = [read_recording(p, preset, vehicle) for p in data]
     if validate:
-        val = [read_recording(p, preset) for p in validate]
+        val = [read_recording(p, preset, vehicle) for p in validate]
     else:
         cal, val = hold_out(cal, holdout)
     return calibrate_recordings(

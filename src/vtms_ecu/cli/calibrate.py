@@ -58,27 +58,32 @@ def run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    bar = tqdm(desc="calibrate", unit="step", leave=False)
+    bars: list[tqdm] = []  # type: ignore[type-arg]
 
     def progress(msg: str) -> None:
-        bar.update(1)
-        bar.set_postfix_str(msg[:60])
+        if not bars:  # created at the first step: errors before it print alone
+            bars.append(tqdm(desc="calibrate", unit="step", leave=False))
+        bars[0].update(1)
+        bars[0].set_postfix_str(msg[:60])
 
-    rep = calibrate_files(
-        args.data,
-        args.validate,
-        args.vehicle,
-        args.out,
-        channels=args.channels,
-        preset=args.preset,
-        dt_s=args.dt,
-        holdout=args.holdout,
-        effects=args.effects,
-        rounds=args.rounds,
-        quick=args.quick,
-        progress=progress,
-    )
-    bar.close()
+    try:
+        rep = calibrate_files(
+            args.data,
+            args.validate,
+            args.vehicle,
+            args.out,
+            channels=args.channels,
+            preset=args.preset,
+            dt_s=args.dt,
+            holdout=args.holdout,
+            effects=args.effects,
+            rounds=args.rounds,
+            quick=args.quick,
+            progress=progress,
+        )
+    finally:
+        for bar in bars:
+            bar.close()
     for role in ("calibration", "validation"):
         for ch, m in rep["final"]["metrics"].get(role, {}).items():
             b = rep["baseline"]["metrics"][role][ch]

@@ -1,0 +1,63 @@
+"""`vtms-ecu calibrate` end to end on plant recordings written as generic CSV tables."""
+
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+import pytest
+
+from vtms_ecu.calibration import plant
+from vtms_ecu.cli.main import main
+from vtms_ecu.vehicle import load_vehicle, reference_vehicle_path
+
+KEYS = ("channels", "datasets", "baseline", "final", "suspects", "effects_tested",
+        "effects_added", "vehicle_file")  # fmt: skip
+
+
+def _write(tmp_path, vehicle, route, ambient, seed):
+    run = plant.run_plant(vehicle, route, ambient, (), seed)
+    path = tmp_path / f"{route}_{ambient:g}.csv"
+    pd.DataFrame(run.recording.signals).to_csv(path, index=False)
+    return path
+
+
+@pytest.mark.slow
+def test_calibrate_writes_report_plots_and_a_loadable_vehicle_file(tmp_path, capsys):
+    vehicle = load_vehicle()
+    cal = _write(tmp_path, vehicle, "nedc", 15.0, 1)
+    val = _write(tmp_path, vehicle, "stopstart", 25.0, 2)
+    out = tmp_path / "out"
+    rc = main([
+        "calibrate", str(cal), "--validate", str(val), "--vehicle", str(reference_vehicle_path()),
+        "--out", str(out), "--quick", "--effects", "sensor_lag", "cabin_heater", "--rounds", "1",
+        "--dt", "4",
+    ])  # fmt: skip
+    assert rc == 0
+    rep = json.loads((out / "report.json").read_text())
+    for key in KEYS:
+        assert key in rep
+    assert rep["datasets"] == {"calibration": [cal.stem], "validation": [val.stem]}
+    for part in ("baseline", "final"):
+        m = rep[part]["metrics"]["validation"]["coolant_engine_out_degC"]
+        assert set(m) >= {"rmse_K", "mae_K", "max_abs_K"}
+        assert rep[part]["parameters"]["heat_input_scale"] > 0
+    assert {t["name"] for t in rep["effects_tested"]} == {"sensor_lag", "cabin_heater"}
+    for png in ("measured_vs_model.png", "residual_vs_suspects.png"):
+        assert (out / png).stat().st_size > 1000
+    loaded = load_vehicle(rep["vehicle_file"])
+    assert [e.name for e in loaded.thermal.effects] == [e["name"] for e in rep["effects_added"]]
+    # simulate loads the calibrated file.
+    assert main(["simulate", "--vehicle", rep["vehicle_file"], "--cycle", "constant:50:60",
+                 "--out", str(tmp_path / "sim")]) == 0  # fmt: skip
+    assert "effects added" in capsys.readouterr().out
+
+
+def test_calibrate_fails_with_one_error_line_on_a_bad_channel(tmp_path, capsys):
+    vehicle = load_vehicle()
+    cal = _write(tmp_path, vehicle, "stopstart", 15.0, 1)
+    rc = main(["calibrate", str(cal), "--vehicle", str(reference_vehicle_path()), "--out",
+               str(tmp_path / "o"), "--channels", "oil_temp_degC"])  # fmt: skip
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "oil_temp_degC" in err

@@ -1,0 +1,126 @@
+"""Calibration building blocks: parameter mapping, vehicle-file output, data, plant, lag."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from vtms_ecu.calibration import parameters as cp
+from vtms_ecu.calibration import plant
+from vtms_ecu.calibration.data import read_recording, recording_from_frame
+from vtms_ecu.calibration.pipeline import hold_out
+from vtms_ecu.calibration.vehicle_file import read_mapping, solid_cp, write_vehicle
+from vtms_ecu.errors import ConfigError, DataError
+from vtms_ecu.model.effects import EFFECTS, SensorLag, first_order_lag, parse_effects
+from vtms_ecu.model.params import SOLIDS
+from vtms_ecu.vehicle import load_vehicle, reference_vehicle_path
+
+VALUES = {
+    "heat_input_scale": 1.2,
+    "htc_coolant": 0.7,
+    "htc_oil": 1.4,
+    "mass_shift": 0.15,
+    "radiator_ua": 0.8,
+    "air_path": 1.3,
+    "ambient_loss": 2.0,
+    "thermostat_offset_K": -3.0,
+}
+
+
+@pytest.fixture(scope="module")
+def vehicle():
+    return load_vehicle()
+
+
+def test_defaults_leave_the_parameters_as_the_file_says(vehicle):
+    base = dataclasses.replace(vehicle.thermal, effects=())
+    assert cp.apply(base, cp.defaults()) == base
+
+
+def test_mass_shift_keeps_the_sum_of_the_solid_masses(vehicle):
+    base = vehicle.thermal
+    cps = solid_cp(read_mapping(reference_vehicle_path()))
+    p = cp.apply(base, {"mass_shift": 0.2}, cps)
+    mass = [c / k for c, k in zip(p.capacity_J_per_K[: len(SOLIDS)], cps, strict=True)]
+    mass0 = [c / k for c, k in zip(base.capacity_J_per_K[: len(SOLIDS)], cps, strict=True)]
+    assert sum(mass) == pytest.approx(sum(mass0), rel=1e-12)
+    assert mass[0] == pytest.approx(1.2 * mass0[0])  # coolant-facing metal grew
+
+
+def test_calibrated_vehicle_file_loads_to_the_fitted_parameters(tmp_path, vehicle):
+    data = read_mapping(reference_vehicle_path())
+    effects = (SensorLag((12.0,)), EFFECTS["cabin_heater"]((55.0,)))
+    path = tmp_path / "v.toml"
+    write_vehicle(path, data, VALUES, effects, "test")
+    loaded = load_vehicle(path)
+    expected = cp.apply(dataclasses.replace(vehicle.thermal, effects=()), VALUES, solid_cp(data))
+    got = dataclasses.replace(loaded.thermal, effects=())
+    np.testing.assert_allclose(got.capacity_J_per_K, expected.capacity_J_per_K, rtol=1e-9)
+    for a, b in zip(got.convection, expected.convection, strict=True):
+        assert a.ref_W_per_K == pytest.approx(b.ref_W_per_K)
+        assert a.floor_W_per_K == pytest.approx(b.floor_W_per_K)
+    assert got.thermostat.heating_temps_K == pytest.approx(expected.thermostat.heating_temps_K)
+    assert got.radiator.ua_air_ref_W_per_K == pytest.approx(expected.radiator.ua_air_ref_W_per_K)
+    assert got.heat_input.scale == pytest.approx(1.2)
+    assert [e.name for e in loaded.thermal.effects] == ["sensor_lag", "cabin_heater"]
+    assert loaded.thermal.effects[1].values == (55.0,)
+
+
+def test_effect_tables_are_validated():
+    with pytest.raises(ConfigError, match="outside"):
+        parse_effects([{"name": "sensor_lag", "time_constant_s": -1.0}])
+    with pytest.raises(ConfigError, match="twice"):
+        parse_effects([{"name": "sensor_lag", "time_constant_s": 1.0}] * 2)
+
+
+def test_every_effect_has_physics_and_bounded_parameters():
+    for name, cls in EFFECTS.items():
+        assert cls.name == name and cls.__doc__ and len(cls.__doc__) > 100
+        assert 1 <= len(cls.parameters) <= 3
+        assert cls.acts_on and cls.depends_on
+        cls.start()  # the start values lie inside the bounds
+
+
+def test_first_order_lag_matches_the_exact_ramp_response():
+    t = np.linspace(0.0, 100.0, 201)
+    u = 2.0 * t  # a ramp: the lagged sensor settles at u - slope * tau
+    y = first_order_lag(t, u, 10.0)
+    exact = 2.0 * (t - 10.0 * (1.0 - np.exp(-t / 10.0)))
+    np.testing.assert_allclose(y, exact, atol=1e-9)
+
+
+def test_generic_table_reads_into_si_and_rejects_missing_columns(tmp_path):
+    n = 50
+    df = pd.DataFrame({
+        "time_s": np.arange(n, dtype=float),
+        "engine_speed_rpm": np.full(n, 1500.0),
+        "bmep_bar": np.full(n, 5.0),
+        "vehicle_speed_kmh": np.full(n, 36.0),
+        "ambient_temp_degC": np.full(n, 20.0),
+        "coolant_engine_out_degC": np.linspace(20.0, 40.0, n),
+    })  # fmt: skip
+    path = tmp_path / "trip.csv"
+    df.to_csv(path, index=False)
+    rec = read_recording(path)
+    assert rec.trace.vehicle_speed_m_s[0] == pytest.approx(10.0)
+    assert rec.trace.bmep_Pa[0] == pytest.approx(5e5)
+    assert rec.measured_K["coolant_engine_out_degC"][0] == pytest.approx(293.15)
+    with pytest.raises(DataError, match="bmep_bar"):
+        recording_from_frame(df.drop(columns="bmep_bar"), "x")
+    cal, val = hold_out([rec], 0.3)
+    assert cal[0].duration_s == pytest.approx(0.7 * rec.duration_s, abs=1.0)
+    assert val[0].trace.time_s[0] >= cal[0].trace.time_s[-1]
+
+
+def test_plant_sensor_is_noisy_quantised_and_late(vehicle):
+    run = plant.run_plant(vehicle, "nedc", 20.0)
+    m = run.recording.measured_K["coolant_engine_out_degC"] - 273.15
+    # Quantised to 0.1 K (to round-off of the float conversion).
+    np.testing.assert_allclose(m * 10.0, np.round(m * 10.0), atol=1e-6)
+    err = m - (run.true_K - 273.15)
+    # Warming up, the hose, the sensor lag and the latency keep the reading below the truth.
+    warming = np.gradient(run.true_K) > 0.02
+    assert np.mean(err[warming]) < -0.1
