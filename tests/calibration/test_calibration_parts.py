@@ -124,3 +124,22 @@ def test_plant_sensor_is_noisy_quantised_and_late(vehicle):
     # Warming up, the hose, the sensor lag and the latency keep the reading below the truth.
     warming = np.gradient(run.true_K) > 0.02
     assert np.mean(err[warming]) < -0.1
+
+
+def test_can_log_decodes_into_the_same_recording(tmp_path, vehicle):
+    from vtms_ecu.canio.dbc import load_database
+    from vtms_ecu.recordings import table_frames, write_log
+
+    rec = plant.run_plant(vehicle, "constant:30:120", 20.0).recording
+    df = pd.DataFrame(rec.signals)
+    path = tmp_path / "trip.log"
+    write_log(path, table_frames(df, load_database()))
+    got = read_recording(path)
+    t = got.trace.time_s
+    # Held at 1 Hz from frames every 20-100 ms: within one sample of the table, and the DBC's
+    # 0.1 K resolution on the coolant.
+    meas = np.interp(t, rec.trace.time_s, rec.measured_K["coolant_engine_out_degC"])
+    assert np.max(np.abs(got.measured_K["coolant_engine_out_degC"][1:] - meas[1:])) < 0.35
+    assert got.trace.engine_speed_rad_s.max() == pytest.approx(
+        rec.trace.engine_speed_rad_s.max(), rel=0.01
+    )

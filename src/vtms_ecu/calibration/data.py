@@ -154,7 +154,8 @@ def read_recording(
 ) -> Recording:
     """Read a table (CSV/Parquet) through the import presets into a recording.
 
-    `preset` None sniffs the header: the carobd and KIT Seat Leon OBD logs, else `generic`.
+    `preset` None: CAN logs by their suffix (decoded with the DBC, `calibration.canlog`);
+    tables by their header: the carobd and KIT Seat Leon OBD logs, else `generic`.
     The OBD presets estimate BMEP through `vehicle` (see `vtms_ecu.recordings`).
     """
     from vtms_ecu.recordings import read_recording as read_table
@@ -162,6 +163,10 @@ def read_recording(
     p = Path(path)
     if not p.is_file():
         raise DataError(f"{p}: no such file")
+    from vtms_ecu.calibration.canlog import is_can_log, read_can_log
+
+    if preset in (None, "can") and is_can_log(p):
+        return read_can_log([p])
     if preset is None:
         preset = "generic" if p.suffix.lower() in (".parquet", ".pq") else sniff_preset(p)
     df = read_table(p, preset, vehicle, **options)

@@ -51,7 +51,8 @@ TRUTH: dict[str, float] = {
 }
 
 HOSE_CELLS = 3
-HOSE_VOLUME_M3 = 0.6e-3  # outlet housing to the sensor boss
+HOSE_VOLUME_M3 = 0.3e-3  # outlet housing to the sensor boss
+HOSE_COUPLING_W_PER_K = 4.0  # per cell, through the housing metal to the outlet coolant
 SENSOR_TAU_S = 3.0
 NOISE_K = 0.05
 QUANTUM_K = 0.1
@@ -118,6 +119,8 @@ def route(name: str) -> tuple[FloatArray, FloatArray]:
     for part in name.split("+"):
         if part == "stopstart":
             parts.append(stop_start_route()[1])
+        elif part.startswith("constant:"):
+            parts.append(np.asarray(load_cycle(part)[1]) * 3.6)
         elif part.startswith("cruise"):
             parts.append(np.full(int(part.removeprefix("cruise") or 600), 100.0))
         else:
@@ -180,9 +183,12 @@ def run_plant(
     for k in range(len(outlet)):
         c_flow = mdot[k] * params.coolant.cp_J_per_kgK
         upstream = outlet[k]
+        g_c = HOSE_COUPLING_W_PER_K
         for i in range(HOSE_CELLS):
-            rate = (c_flow + g_loss) / cell_c
-            target = (c_flow * upstream + g_loss * amb_K) / (c_flow + g_loss)
+            rate = (c_flow + g_loss + g_c) / cell_c
+            target = (c_flow * upstream + g_loss * amb_K + g_c * outlet[k]) / (
+                c_flow + g_loss + g_c
+            )
             cells[i] = target + (cells[i] - target) * np.exp(-rate * dt)
             upstream = cells[i]
         sensor = upstream + (sensor - upstream) * np.exp(-dt / SENSOR_TAU_S)
