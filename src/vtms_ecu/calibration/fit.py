@@ -142,6 +142,8 @@ class FitResult:
     uncertainty: dict[str, float] = field(default_factory=dict)
     correlation: dict[str, dict[str, float]] = field(default_factory=dict)
     evaluations: int = 0
+    jac: FloatArray | None = None  # d residual / d fitted, data rows only
+    fun: FloatArray | None = None  # residual at the solution, data rows only
 
 
 def _grid_masks(
@@ -179,6 +181,30 @@ def _grid_masks(
     return out
 
 
+Plan = list[tuple[Recording, FloatArray, dict[str, np.ndarray], dict[str, FloatArray]]]
+
+
+def make_plan(setup: Setup, recs: Sequence[Recording], stage: str) -> Plan:
+    """What a stage compares: per recording the part to run, its grid, masks and data."""
+    plan = []
+    for use, grid, masks in _grid_masks(setup, recs, stage):
+        meas = {ch: np.interp(grid, use.trace.time_s, use.measured_K[ch]) for ch in masks}
+        plan.append((use, grid, masks, meas))
+    return plan
+
+
+def plan_residuals(setup: Setup, plan: Plan, cand: Candidate) -> FloatArray:
+    """Model minus measurement on the plan's grid, channels and recordings in order."""
+    model = Model(cand.params(setup))
+    res = []
+    for use, grid, masks, meas in plan:
+        pred = predict(setup, cand, use, model)
+        for ch, mask in masks.items():
+            g = np.interp(grid, use.trace.time_s, pred.model_K[ch])
+            res.append((g - meas[ch])[mask])
+    return np.concatenate(res) if res else np.zeros(0)
+
+
 def _residual_fn(
     setup: Setup,
     recs: Sequence[Recording],
@@ -189,10 +215,7 @@ def _residual_fn(
     fitted_effects: Sequence[tuple[type[Effect], int, int]],
 ) -> tuple[Callable[[FloatArray], FloatArray], int, list[int]]:
     """Residuals on the stage's grid as a function of the fitted vector; also its size."""
-    plan = []
-    for use, grid, masks in _grid_masks(setup, recs, stage):
-        meas = {ch: np.interp(grid, use.trace.time_s, use.measured_K[ch]) for ch in masks}
-        plan.append((use, grid, masks, meas))
+    plan = make_plan(setup, recs, stage)
     n_res = int(sum(int(m.sum()) for *_, masks, _ in plan for m in masks.values()))
     n_core = len(names) - sum(k for _, _, k in fitted_effects)
     counter = [0]
@@ -204,15 +227,7 @@ def _residual_fn(
         effects = list(fixed_effects)
         for et, i, k in fitted_effects:
             effects.append(et(tuple(float(v) for v in x[i : i + k])))
-        cand = Candidate(values, tuple(effects))
-        model = Model(cand.params(setup))
-        res = []
-        for use, grid, masks, meas in plan:
-            pred = predict(setup, cand, use, model)
-            for ch, mask in masks.items():
-                g = np.interp(grid, use.trace.time_s, pred.model_K[ch])
-                res.append((g - meas[ch])[mask])
-        out = np.concatenate(res) if res else np.zeros(0)
+        out = plan_residuals(setup, plan, Candidate(values, tuple(effects)))
         return np.concatenate([out, prior_weight * _prior(x[:n_core], names[:n_core])])
 
     # A weak prior keeps the vehicle file's values unless the data say otherwise (the thesis
@@ -290,7 +305,17 @@ def fit(
     unc, corr = _uncertainty(best.jac, best.fun, names)
     if setup.progress:
         setup.progress(f"{stage}: rmse {rmse:.3f} K after {counter[0]} runs")
-    return FitResult(values, tuple(names), float(best.cost), rmse, unc, corr, counter[0])
+    return FitResult(
+        values,
+        tuple(names),
+        float(best.cost),
+        rmse,
+        unc,
+        corr,
+        counter[0],
+        np.asarray(best.jac)[:n_res],
+        np.asarray(best.fun)[:n_res],
+    )
 
 
 def _uncertainty(

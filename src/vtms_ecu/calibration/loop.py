@@ -21,6 +21,8 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from vtms_ecu.calibration import fit as ft
 from vtms_ecu.calibration import parameters as cp
 from vtms_ecu.calibration.data import Recording
@@ -33,6 +35,7 @@ CORRELATION_TIME_S = 60.0
 MIN_GAIN = 0.10  # relative drop of the validation RMSE an effect must bring
 MIN_GAIN_K = 0.05  # and absolute: above the noise of a good coolant sensor
 MAX_ROUNDS = 3
+SHORTLIST = 3  # candidates per round refitted in full after the linearised screening
 # Base parameters re-fitted with each candidate: those an added effect trades against.
 REFIT_WITH = ("heat_input_scale", "radiator_ua", "thermostat_offset_K")
 
@@ -52,6 +55,50 @@ class LoopResult:
 def _val_rmse(setup: ft.Setup, cand: ft.Candidate, val: Sequence[Recording], ch: str) -> float:
     m = ft.metrics(ft.predict_all(setup, cand, val), [ch])
     return m[ch]["rmse_K"] if ch in m else math.nan
+
+
+def screen(
+    setup: ft.Setup,
+    cal: Sequence[Recording],
+    r0: ft.FitResult,
+    current: ft.Candidate,
+    names: Sequence[str],
+) -> dict[str, float]:
+    """Linearised gain of each candidate at the current fit (a score test), cheapest first.
+
+    With the Jacobian J of the current fit and one finite-difference column per parameter of
+    the candidate (the effect off -> at its typical size), the bounded linear least-squares
+    step [J, j] d = -r predicts the calibration RMSE the candidate could reach. Costs one
+    run per candidate parameter instead of a full fit. Sorted by the predicted RMSE.
+    """
+    from scipy.optimize import lsq_linear
+
+    if r0.jac is None or r0.fun is None:
+        return {n: math.nan for n in names}
+    plan = ft.make_plan(setup, cal, "all")
+    f0 = r0.fun
+    out = {}
+    for name in names:
+        cls = EFFECTS[name]
+        cols = []
+        for i, p in enumerate(cls.parameters):
+            vals = [q.lo for q in cls.parameters]
+            vals[i] = min(p.lo + p.scale, p.hi)
+            on = ft.Candidate(current.values, (*current.effects, cls(tuple(vals))))
+            r_on = ft.plan_residuals(setup, plan, on)
+            if r_on.shape != f0.shape:
+                cols = []
+                break
+            cols.append((r_on - f0) / (vals[i] - p.lo))
+        if not cols:
+            out[name] = math.nan
+            continue
+        a = np.column_stack([r0.jac, *cols])
+        lo = np.full(a.shape[1], -np.inf)
+        lo[r0.jac.shape[1] :] = 0.0  # an effect cannot run backwards
+        sol = lsq_linear(a, -f0, bounds=(lo, np.full(a.shape[1], np.inf)))
+        out[name] = float(np.sqrt(np.mean((f0 + a @ sol.x) ** 2)))
+    return dict(sorted(out.items(), key=lambda kv: kv[1] if math.isfinite(kv[1]) else 1e9))
 
 
 def n_effective(val: Sequence[Recording]) -> float:
@@ -95,9 +142,20 @@ def run_loop(
         if null_rmse < now:
             current, now = null, null_rmse
         best: tuple[float, float, ft.Candidate, Effect] | None = None
+        open_names = [n for n in names if not any(e.name == n for e in current.effects)]
+        screened = screen(setup, cal, r0, null, open_names)
+        for name, pred_rmse in screened.items():
+            say(f"round {rnd}: {name:22s} screened: calibration rmse -> {pred_rmse:.3f} K")
+        # Only candidates whose linearised gain could reach the threshold are refitted.
+        shortlist = [n for n, v in screened.items() if v <= r0.rmse_K * (1 - MIN_GAIN / 2)]
         for name in names:
-            if any(e.name == name for e in current.effects):
-                continue
+            if name in screened and name not in shortlist:
+                out.tested.append({
+                    "round": rnd, "name": name, "depends_on": list(EFFECTS[name].depends_on),
+                    "screen_rmse_K": round(screened[name], 4), "validation_rmse_K": None,
+                    "score": None, "significant": False, "accepted": False,
+                })  # fmt: skip
+        for name in shortlist[:SHORTLIST]:
             effect = EFFECTS[name].start()
             effs = (*current.effects, effect)
             r = ft.fit(setup, cal, "all", core_names, current.values, effs, True, 1,
@@ -123,6 +181,7 @@ def run_loop(
                 "round": rnd,
                 "name": name,
                 "depends_on": list(EFFECTS[name].depends_on),
+                "screen_rmse_K": round(screened[name], 4),
                 "validation_rmse_K": round(rmse, 4),
                 "calibration_rmse_K": round(r.rmse_K, 4),
                 "score": round(score, 3),

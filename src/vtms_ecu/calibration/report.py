@@ -111,6 +111,10 @@ def build_report(
     return _round(report), {"baseline": base_p, "final": fin_p}
 
 
+def _num(x: Any, fmt: str = ".3f") -> str:
+    return "-" if x is None or (isinstance(x, float) and not np.isfinite(x)) else format(x, fmt)
+
+
 def write_markdown(path: Path, rep: dict[str, Any]) -> None:
     lines = ["# Calibration report", ""]
     lines += [f"- calibration data: {', '.join(rep['datasets']['calibration'])}",
@@ -140,11 +144,12 @@ def write_markdown(path: Path, rep: dict[str, Any]) -> None:
         lines.append(f"| {s['signal']} | {s['correlation']:+.2f} | "
                      f"{s['heat_flow_correlation']:+.2f} |")  # fmt: skip
     lines += ["", "## Effects tested", "",
-              "| round | effect | validation RMSE [K] | score | accepted |",
-              "|---|---|---|---|---|"]  # fmt: skip
+              "| round | effect | screened cal. RMSE [K] | validation RMSE [K] | score "
+              "| accepted |", "|---|---|---|---|---|---|"]  # fmt: skip
     for t in rep["effects_tested"]:
-        lines.append(f"| {t['round']} | {t['name']} | {t['validation_rmse_K']:.3f} | "
-                     f"{t['score']:+.1f} | {'yes' if t['accepted'] else ''} |")  # fmt: skip
+        lines.append(f"| {t['round']} | {t['name']} | {_num(t.get('screen_rmse_K'))} | "
+                     f"{_num(t['validation_rmse_K'])} | {_num(t['score'], '+.1f')} | "
+                     f"{'yes' if t['accepted'] else ''} |")  # fmt: skip
     lines += ["", "## Effects added", ""]
     if not rep["effects_added"]:
         lines.append("None: no candidate improved the validation data significantly.")
