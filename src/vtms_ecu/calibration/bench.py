@@ -38,11 +38,13 @@ def run(quick: bool) -> Report:
     rep.figures["plant_s"] = time.perf_counter() - t0
     rep.figures["recording_h"] = [round(r.duration_s / 3600, 2) for r in recs]
     with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = calibrate_recordings(
             recs[:2], recs[2:], reference_vehicle_path(), Path(tmp), quick=quick
         )
         wall = time.perf_counter() - t0
+        # CPU time of this process: the figure that does not depend on the other load.
+        rep.figures["calibration_cpu_s"] = time.process_time() - c0
     rep.figures["effects_added"] = ",".join(e["name"] for e in out["effects_added"]) or "none"
     rep.figures["candidates_tested"] = len(out["effects_tested"])
     m = out["final"]["metrics"]["validation"]["coolant_engine_out_degC"]

@@ -29,11 +29,17 @@ def plant_setup(vehicle: Vehicle, dt_s: float = 2.0) -> ft.Setup:
 
 
 def loop_on_plant(
-    vehicle: Vehicle, effect_names: Sequence[str], setup: ft.Setup | None = None, **kw: Any
+    vehicle: Vehicle,
+    effect_names: Sequence[str],
+    setup: ft.Setup | None = None,
+    cal_routes: plant.Routes = plant.CALIBRATION_ROUTES,
+    val_routes: plant.Routes = plant.VALIDATION_ROUTES,
+    **kw: Any,
 ) -> tuple[LoopResult, float, float]:
     """Run the loop on plant data with the named effects; (result, baseline, final val RMSE)."""
     setup = setup or plant_setup(vehicle)
-    cal, val = plant.plant_datasets(vehicle, [plant.PLANT_EFFECTS[n] for n in effect_names])
+    effects = [plant.PLANT_EFFECTS[n] for n in effect_names]
+    cal, val = plant.plant_datasets(vehicle, effects, 0, cal_routes, val_routes)
     lr = run_loop(setup, cal, val, **kw)
     base = ft.metrics(ft.predict_all(setup, lr.baseline, val), [CHANNEL])[CHANNEL]["rmse_K"]
     final = ft.metrics(ft.predict_all(setup, lr.final, val), [CHANNEL])[CHANNEL]["rmse_K"]

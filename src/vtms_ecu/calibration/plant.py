@@ -227,15 +227,21 @@ CALIBRATION_ROUTES = (("nedc+wltc", 15.0), ("cruise900+stopstart", 5.0))
 VALIDATION_ROUTES = (("wltc+stopstart", 25.0),)
 
 
+Routes = Sequence[tuple[str, float]]
+
+
 def plant_datasets(
-    vehicle: Vehicle, effects: Sequence[fx.Effect] = (), seed: int = 0
+    vehicle: Vehicle,
+    effects: Sequence[fx.Effect] = (),
+    seed: int = 0,
+    cal_routes: Routes = CALIBRATION_ROUTES,
+    val_routes: Routes = VALIDATION_ROUTES,
 ) -> tuple[list[Recording], list[Recording]]:
     cal = [
-        run_plant(vehicle, r, a, effects, seed + i).recording
-        for i, (r, a) in enumerate(CALIBRATION_ROUTES)
+        run_plant(vehicle, r, a, effects, seed + i).recording for i, (r, a) in enumerate(cal_routes)
     ]
     val = [
         run_plant(vehicle, r, a, effects, seed + 10 + i).recording
-        for i, (r, a) in enumerate(VALIDATION_ROUTES)
+        for i, (r, a) in enumerate(val_routes)
     ]
     return cal, val

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from vtms_ecu.calibration import fit as ft
+from vtms_ecu.calibration import parameters as cp
 from vtms_ecu.calibration.data import Recording
 from vtms_ecu.calibration.loop import LoopResult
 
@@ -65,12 +66,14 @@ def build_report(
     val: Sequence[Recording],
     vehicle_file: str,
 ) -> tuple[dict[str, Any], dict[str, dict[str, list[ft.Prediction]]]]:
+    file_m, file_p = role_metrics(setup, ft.Candidate(cp.defaults()), cal, val)
     base_m, base_p = role_metrics(setup, lr.baseline, cal, val)
     fin_m, fin_p = role_metrics(setup, lr.final, cal, val)
     final_fit = lr.final_fit
     report: dict[str, Any] = {
         "channels": list(setup.channels),
         "datasets": {"calibration": [r.name for r in cal], "validation": [r.name for r in val]},
+        "uncalibrated": {"metrics": file_m, "warm_up_80C": warm_up_times(file_p["validation"])},
         "baseline": {
             "parameters": lr.baseline.values,
             "uncertainty": lr.baseline_stages[-1].uncertainty,
@@ -122,15 +125,21 @@ def write_markdown(path: Path, rep: dict[str, Any]) -> None:
               f"- channels: {', '.join(rep['channels'])}",
               f"- vehicle file written: `{rep['vehicle_file']}`", ""]  # fmt: skip
     lines += ["## Before and after", "",
-              "| role | channel | baseline RMSE [K] | final RMSE [K] | baseline max [K] "
-              "| final max [K] |", "|---|---|---|---|---|---|"]  # fmt: skip
+              "RMSE / max |error| in K: the vehicle file as given, calibrated without effects "
+              "(baseline), calibrated with the effects added (final).", "",
+              "| role | channel | file | baseline | final |", "|---|---|---|---|---|"]  # fmt: skip
     for role in ("calibration", "validation"):
         for ch, m in rep["baseline"]["metrics"].get(role, {}).items():
+            u = rep["uncalibrated"]["metrics"][role].get(ch, {})
             f = rep["final"]["metrics"][role].get(ch, {})
-            lines.append(
-                f"| {role} | {ch} | {m['rmse_K']:.2f} | {f.get('rmse_K', float('nan')):.2f} "
-                f"| {m['max_abs_K']:.2f} | {f.get('max_abs_K', float('nan')):.2f} |"
-            )
+            cells = [f"{x.get('rmse_K', float('nan')):.2f} / {x.get('max_abs_K', float('nan')):.2f}"
+                     for x in (u, m, f)]  # fmt: skip
+            lines.append(f"| {role} | {ch} | {' | '.join(cells)} |")
+    lines += ["", "Time to 80 °C on validation (measured / model, s):", ""]
+    for part in ("uncalibrated", "final"):
+        items = [f"{w['recording']} {_num(w['measured_s'], '.0f')}/{_num(w['model_s'], '.0f')}"
+                 for w in rep[part]["warm_up_80C"]]  # fmt: skip
+        lines.append(f"- {part}: {', '.join(items)}")
     lines += ["", "## Parameters", "", "| parameter | baseline | final | 1-sigma (final) |",
               "|---|---|---|---|"]  # fmt: skip
     unc = rep["final"]["uncertainty"]
