@@ -284,14 +284,42 @@ def fit(
         shift = lo_a < 0
         x[shift] = np.array(x0)[shift] + 0.3 * u[shift] * (hi_a - lo_a)[shift]
         trials.append(np.clip(x, lo_a + 1e-9, hi_a - 1e-9))
+    # Finite-difference steps sized to what moves the model: a few percent of a multiplier,
+    # a few tenths of a kelvin of an offset. Steps much smaller than the model's own
+    # discreteness (thermostat, fan switch, time step) would see no slope at all.
+    steps = np.array([
+        0.3 if n == "thermostat_offset_K" else 0.02 if n == "mass_shift" else
+        (0.03 * sc if "." in n else 0.0) for n, sc in zip(names, scale, strict=True)
+    ])  # fmt: skip
+    cache: dict[bytes, FloatArray] = {}
+
+    def fun(x: FloatArray) -> FloatArray:
+        key = x.tobytes()
+        if key not in cache:
+            cache.clear()
+            cache[key] = fn(x)
+        return cache[key]
+
+    def jac(x: FloatArray) -> FloatArray:
+        f0 = fun(x)
+        cols = []
+        for i in range(len(x)):
+            h = steps[i] if steps[i] > 0 else 0.03 * max(abs(x[i]), 0.1)
+            if x[i] + h > hi_a[i]:
+                h = -h  # step inwards at the upper bound
+            xh = x.copy()
+            xh[i] += h
+            cols.append((fn(xh) - f0) / h)
+        return np.column_stack(cols)
+
     best = None
     for x_init in trials:
         sol = least_squares(
-            fn,
+            fun,
             x_init,
+            jac=jac,
             bounds=(lo_a, hi_a),
             x_scale=np.array(scale),
-            diff_step=1e-2,
             max_nfev=max_nfev,
             xtol=1e-4,
             ftol=1e-5,

@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 
 CORRELATION_TIME_S = 60.0
 MIN_GAIN = 0.10  # relative drop of the validation RMSE an effect must bring
-MIN_GAIN_K = 0.05  # and absolute: above the noise of a good coolant sensor
+MIN_GAIN_K = 0.1  # and absolute: twice the noise of a good sensor, one 0.1 K step
 MAX_ROUNDS = 3
 SHORTLIST = 3  # candidates per round refitted in full after the linearised screening
 # Base parameters re-fitted with each candidate: those an added effect trades against.

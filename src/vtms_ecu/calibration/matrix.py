@@ -20,7 +20,7 @@ CHANNEL = "coolant_engine_out_degC"
 WITHIN_K = 0.3  # of the no-effect calibration (issue 7)
 
 
-def plant_setup(vehicle: Vehicle, dt_s: float = 2.0) -> ft.Setup:
+def plant_setup(vehicle: Vehicle, dt_s: float = 1.0) -> ft.Setup:
     return ft.Setup(
         base=dataclasses.replace(vehicle.thermal, effects=()),
         solid_cp=plant.vehicle_solid_cp(vehicle),

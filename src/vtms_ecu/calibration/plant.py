@@ -9,7 +9,7 @@ known ways, so that a calibration must find them. Compared with the model it has
   to the sensor boss (plug flow with mixing, losing heat to the under-hood air) and the
   sensor body itself (first-order lag): 16 states against the model's 12;
 - a transport delay (the hose at the pump's flow, plus one sample of bus latency), sensor
-  noise (0.05 K rms), quantisation (0.1 K) and a sensor lag (3 s);
+  noise (0.05 K rms), quantisation (0.1 K) and a sensor lag (1 s);
 - optional effects, in forms that differ from the library's (other nodes, exponents,
   thresholds), so that the library's effect approximates rather than copies them.
 
@@ -51,9 +51,9 @@ TRUTH: dict[str, float] = {
 }
 
 HOSE_CELLS = 3
-HOSE_VOLUME_M3 = 0.3e-3  # outlet housing to the sensor boss
+HOSE_VOLUME_M3 = 0.15e-3  # outlet housing to the sensor boss
 HOSE_COUPLING_W_PER_K = 4.0  # per cell, through the housing metal to the outlet coolant
-SENSOR_TAU_S = 3.0
+SENSOR_TAU_S = 1.0
 NOISE_K = 0.05
 QUANTUM_K = 0.1
 
