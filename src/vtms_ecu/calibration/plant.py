@@ -90,7 +90,7 @@ class PlantColdOilFriction(fx.ColdOilFriction):
 # channel by a few K on the routes below.
 PLANT_EFFECTS: dict[str, fx.Effect] = {
     "surface_convection": PlantSurfaceConvection((60.0,)),
-    "cabin_heater": fx.CabinHeater((80.0,)),
+    "cabin_heater": fx.CabinHeater((150.0,)),
     "egr_cooler": PlantEgrCooler((0.05,)),
     "cold_oil_friction": PlantColdOilFriction((1.0,)),
     "sensor_lag": fx.SensorLag((25.0,)),

@@ -216,25 +216,32 @@ class CabinHeater(Effect):
     """The cabin heater core taking heat from the coolant in the heater path.
 
     With the blower on, the heater core passes the coolant's heat to the cabin air entering at
-    ambient temperature (fresh-air mode). Its duty is limited both by the air side (a fixed UA
-    with the blower at a constant setting) and by the coolant's capacity rate through the
-    heater path: G = 1 / (1 / UA + 1 / (mdot_heater * cp)), zero when the pump stands.
+    ambient temperature (fresh-air mode). Its duty is limited both by the air side and by the
+    coolant's capacity rate through the heater path: G = 1 / (1 / UA + 1 / (mdot_heater * cp)),
+    zero when the pump stands. The climate control asks for heat as the cabin loses it: the
+    air-side UA (blower speed, blend door) grows linearly as the ambient falls below 20 degC
+    and is full at 0 degC and below; in summer the heater is off.
     """
 
     name: ClassVar[str] = "cabin_heater"
     depends_on: ClassVar[tuple[str, ...]] = ("heater", "ambient_temp_degC", "mdot_heater_kg_s")
     acts_on: ClassVar[str] = "heater"
     parameters: ClassVar[tuple[EffectParameter, ...]] = (
-        EffectParameter("ua_W_per_K", 0.0, 1000.0, 10.0, 50.0, "heater core UA, blower on"),
+        EffectParameter("ua_W_per_K", 0.0, 1000.0, 10.0, 50.0, "heater core UA at <= 0 degC"),
     )
     has_terms: ClassVar[bool] = True
+    comfort_K: ClassVar[float] = ZERO_DEGC_K + 20.0
+    full_K: ClassVar[float] = ZERO_DEGC_K
 
     def patterns(self) -> list[FloatArray]:
         return _to_boundary(HEATER)
 
     def weights(self, ctx: EffectContext, values: Sequence[Any]) -> tuple[Any, ...]:
         c_flow = ctx.c_heater_W_per_K
-        ua = values[0]
+        demand = np.clip(
+            (self.comfort_K - ctx.temp_ambient_K) / (self.comfort_K - self.full_K), 0.0, 1.0
+        )
+        ua = values[0] * demand
         g = ua * c_flow / (ua + c_flow + 1e-9)
         return g, g * ctx.temp_ambient_K
 
