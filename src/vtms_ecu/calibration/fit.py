@@ -23,7 +23,7 @@ from vtms_ecu.calibration.data import CHANNELS, Recording
 from vtms_ecu.model.effects import Effect, with_effects
 from vtms_ecu.model.linalg import FloatArray
 from vtms_ecu.model.network import Model, State
-from vtms_ecu.model.params import NODES, ThermalParams
+from vtms_ecu.model.params import ThermalParams
 from vtms_ecu.model.simulate import Result, simulate
 
 log = logging.getLogger(__name__)
@@ -409,6 +409,3 @@ def split_values(
         )
         out.append(type(e)(vals))
     return core, tuple(out)
-
-
-NODE_NAMES = NODES
