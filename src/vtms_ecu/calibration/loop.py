@@ -146,8 +146,10 @@ def run_loop(
         screened = screen(setup, cal, r0, null, open_names)
         for name, pred_rmse in screened.items():
             say(f"round {rnd}: {name:22s} screened: calibration rmse -> {pred_rmse:.3f} K")
-        # Only candidates whose linearised gain could reach the threshold are refitted.
-        shortlist = [n for n, v in screened.items() if v <= r0.rmse_K * (1 - MIN_GAIN / 2)]
+        # The best few by linearised gain are refitted in full; the validation data decide.
+        # (An effect the base parameters can mimic on the calibration trips shows a small
+        # calibration gain but a large validation one: no threshold on the screening.)
+        shortlist = [n for n, v in screened.items() if math.isfinite(v) and v < r0.rmse_K]
         for name in names:
             if name in screened and name not in shortlist:
                 out.tested.append({
@@ -170,7 +172,7 @@ def run_loop(
             )
             # The candidate nests the current model: a fit that does not lower the
             # calibration residual has not found the effect, whatever validation says.
-            fits_better = r.rmse_K <= r0.rmse_K * (1 - MIN_GAIN / 2)
+            fits_better = r.rmse_K < r0.rmse_K
             significant = (
                 fits_better
                 and score < 0
