@@ -150,6 +150,7 @@ def run_loop(
         # (An effect the base parameters can mimic on the calibration trips shows a small
         # calibration gain but a large validation one: no threshold on the screening.)
         shortlist = [n for n, v in screened.items() if math.isfinite(v) and v < r0.rmse_K]
+        shortlist = shortlist[:SHORTLIST]
         for name in names:
             if name in screened and name not in shortlist:
                 out.tested.append({
@@ -157,7 +158,7 @@ def run_loop(
                     "screen_rmse_K": round(screened[name], 4), "validation_rmse_K": None,
                     "score": None, "significant": False, "accepted": False,
                 })  # fmt: skip
-        for name in shortlist[:SHORTLIST]:
+        for name in shortlist:
             effect = EFFECTS[name].start()
             effs = (*current.effects, effect)
             r = ft.fit(setup, cal, "all", core_names, current.values, effs, True, 1,
