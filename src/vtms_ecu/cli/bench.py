@@ -14,6 +14,7 @@ BENCHMARKS: dict[str, str] = {
     "observer": "vtms_ecu.observer_bench:run",
     "replay": "vtms_ecu.replay.bench:run",
     "recordings": "vtms_ecu.replay.bench_recordings:run",
+    "calibration": "vtms_ecu.calibration.bench:run",
 }
 
 

@@ -22,6 +22,7 @@ SUBCOMMANDS: dict[str, str] = {
     "import": "import_",
     "state": "state",
     "replay": "replay",
+    "calibrate": "calibrate",
     # further subcommands: one line each, "name": "module under vtms_ecu.cli"
 }
 
