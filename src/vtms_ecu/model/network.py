@@ -29,12 +29,17 @@ the thermostat still; only b is then new, and the step costs one matrix-vector p
 from __future__ import annotations
 
 import math
-from bisect import bisect_right
 from typing import NamedTuple
 
 import numpy as np
 
 from vtms_ecu.model.effects import EffectContext
+from vtms_ecu.model.laws import (
+    friction_W,
+    interp2,
+    radiator_conductance_W_per_K,
+    thermostat_step,
+)
 from vtms_ecu.model.linalg import FloatArray, StepOperator, as_pattern_stack
 from vtms_ecu.model.params import (
     BLOCK_JACKET,
@@ -47,9 +52,7 @@ from vtms_ecu.model.params import (
     OIL,
     RADIATOR,
     ThermalParams,
-    ThermostatParams,
     _vogel,
-    interp1,
 )
 
 _N = N_NODES
@@ -379,7 +382,7 @@ class Model:
         m_air = rho_area * (
             ram * (v_vehicle if v_vehicle > 0.0 else 0.0) + natural + fan_duty * fan_speed
         )
-        g_rad = _radiator_conductance(self._radiator_k, m_rad, m_air) if m_rad > 0.0 else 0.0
+        g_rad = radiator_conductance_W_per_K(self._radiator_k, m_rad, m_air) if m_rad > 0.0 else 0.0
 
         # Conductance weights (W/K): the step operator reuses its propagator while they stay.
         # They are a function of these four flows alone: the same flows, the same list.
@@ -407,7 +410,7 @@ class Model:
             point = (speed, inputs.bmep_Pa)
             last_point, fuel, wall = self._last_map
             if point != last_point:
-                fuel, wall = _interp2(speed_bp, bmep_bp, fuel_map, self._wall_map, *point)
+                fuel, wall = interp2(speed_bp, bmep_bp, fuel_map, self._wall_map, *point)
                 self._last_map = (point, fuel, wall)
             g_gas = gas_coeff * wall
             for node, share in self._gas_split:
@@ -416,7 +419,7 @@ class Model:
                 wall_W += q
         else:
             sw += self._no_gas
-        friction = _friction(self._friction_k, speed, temps[OIL]) if running else 0.0
+        friction = friction_W(self._friction_k, speed, temps[OIL]) if running else 0.0
         sw.append(friction)
         if self._effects:
             ctx = EffectContext(
@@ -459,35 +462,7 @@ class Model:
 
     def friction_power_W(self, speed_rad_s: float, temp_oil_K: float) -> float:
         """Friction heat: FMEP(speed) at warm oil, raised by the oil's viscosity when cold."""
-        return _friction(self._friction_k, speed_rad_s, temp_oil_K)
-
-
-def _friction(k: tuple[float, ...], speed_rad_s: float, temp_oil_K: float) -> float:
-    a, b, c, vb, va, vc, nu_ref, exponent, max_factor, scale, displacement_m3 = k
-    n_krpm = speed_rad_s * (60.0 / (2000.0 * math.pi))
-    fmep_warm = a + b * n_krpm + c * n_krpm * n_krpm
-    ratio = math.exp(va + vb / max(temp_oil_K - vc, 1.0)) / nu_ref
-    factor: float = ratio**exponent
-    if factor > max_factor:
-        factor = max_factor
-    fmep = max(fmep_warm, 0.0) * factor * scale
-    return fmep * displacement_m3 * speed_rad_s / (4.0 * math.pi)
-
-
-def thermostat_step(
-    pellet_K: float, opening: float, temp_coolant_K: float, dt_s: float, th: ThermostatParams
-) -> tuple[float, float]:
-    """The wax thermostat over one step: (pellet temperature, opening) after it.
-
-    The pellet lags the coolant around it as a first-order element (exact for a constant
-    coolant temperature over the step). The opening moves along the heating curve while the
-    pellet warms beyond it, along the cooling curve while it cools below it, and stays where
-    it is in between: the hysteresis band of a real wax element.
-    """
-    pellet = temp_coolant_K + (pellet_K - temp_coolant_K) * math.exp(-dt_s / th.time_constant_s)
-    lower = interp1(pellet, th.heating_temps_K, th.heating_opening)
-    upper = interp1(pellet, th.cooling_temps_K, th.cooling_opening)
-    return pellet, min(max(opening, lower), upper)
+        return friction_W(self._friction_k, speed_rad_s, temp_oil_K)
 
 
 def _laplace(m: FloatArray, a: int, b: int, g: float) -> None:
@@ -495,54 +470,3 @@ def _laplace(m: FloatArray, a: int, b: int, g: float) -> None:
     m[b, b] += g
     m[a, b] -= g
     m[b, a] -= g
-
-
-def _radiator_conductance(k: tuple[float, ...], m_coolant: float, m_air: float) -> float:
-    """Conductance from the radiator node to the air that reproduces epsilon-NTU.
-
-    The node is a mixing cell at the radiator's outlet temperature. With inflow capacity rate
-    C_c and epsilon-NTU duty Q = eps * C_min * (T_in - T_air), the steady state of the cell
-    gives G = eps * C_min * C_c / (C_c - eps * C_min). Cross-flow, both fluids unmixed.
-    """
-    cp_coolant, cp_air, ua_air_ref, mdot_air_ref, air_exp, ua_cool_ref, mdot_cool_ref, cool_exp = k
-    c_cool = m_coolant * cp_coolant
-    c_air = m_air * cp_air
-    if c_cool <= 1e-9 or c_air <= 1e-9:
-        return 0.0
-    ua_air = ua_air_ref * (m_air / mdot_air_ref) ** air_exp
-    ua_cool = ua_cool_ref * (m_coolant / mdot_cool_ref) ** cool_exp
-    ua = 1.0 / (1.0 / ua_air + 1.0 / ua_cool)
-    c_min, c_max = (c_cool, c_air) if c_cool < c_air else (c_air, c_cool)
-    ntu = ua / c_min
-    cr = c_min / c_max
-    eps = 1.0 - math.exp((ntu**0.22 / cr) * (math.exp(-cr * ntu**0.78) - 1.0))
-    eps = min(eps, 0.999)
-    denominator = c_cool - eps * c_min
-    return eps * c_min * c_cool / max(denominator, 1e-3 * c_cool)
-
-
-def _interp2(
-    xs: tuple[float, ...],
-    ys: tuple[float, ...],
-    t1: tuple[tuple[float, ...], ...],
-    t2: tuple[tuple[float, ...], ...],
-    x: float,
-    y: float,
-) -> tuple[float, float]:
-    """Bilinear interpolation of two [x][y] tables on the same grid, clamped to its edges."""
-    i = _segment(xs, x)
-    j = _segment(ys, y)
-    tx = min(max((x - xs[i]) / (xs[i + 1] - xs[i]), 0.0), 1.0)
-    ty = min(max((y - ys[j]) / (ys[j + 1] - ys[j]), 0.0), 1.0)
-    out = []
-    for table in (t1, t2):
-        r0, r1 = table[i], table[i + 1]
-        low = r0[j] + ty * (r0[j + 1] - r0[j])
-        high = r1[j] + ty * (r1[j + 1] - r1[j])
-        out.append(low + tx * (high - low))
-    return out[0], out[1]
-
-
-def _segment(xs: tuple[float, ...], x: float) -> int:
-    i = bisect_right(xs, x) - 1
-    return 0 if i < 0 else (len(xs) - 2 if i > len(xs) - 2 else i)
