@@ -83,13 +83,14 @@ def interp2(
     j = _segment(ys, y)
     tx = min(max((x - xs[i]) / (xs[i + 1] - xs[i]), 0.0), 1.0)
     ty = min(max((y - ys[j]) / (ys[j + 1] - ys[j]), 0.0), 1.0)
-    out = []
-    for table in (t1, t2):
-        r0, r1 = table[i], table[i + 1]
-        low = r0[j] + ty * (r0[j + 1] - r0[j])
-        high = r1[j] + ty * (r1[j + 1] - r1[j])
-        out.append(low + tx * (high - low))
-    return out[0], out[1]
+    k = j + 1
+    r0, r1 = t1[i], t1[i + 1]
+    low = r0[j] + ty * (r0[k] - r0[j])
+    high = r1[j] + ty * (r1[k] - r1[j])
+    s0, s1 = t2[i], t2[i + 1]
+    low2 = s0[j] + ty * (s0[k] - s0[j])
+    high2 = s1[j] + ty * (s1[k] - s1[j])
+    return low + tx * (high - low), low2 + tx * (high2 - low2)
 
 
 def _segment(xs: tuple[float, ...], x: float) -> int:
