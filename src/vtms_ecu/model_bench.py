@@ -8,8 +8,8 @@
   the hybrid's engine-off phases and fuel cut-off, the thermostat opening and regulating, and
   the ambient temperature changing from lap to lap (so neither the state nor the inputs are
   frozen); from it the real-time factor dt / median step;
-- the share of those steps that reused the previous step's propagator (bit-identical
-  results; engine off, or a steady operating point with the thermostat still);
+- the share of those steps that reused the previous step's propagator (both pumps standing:
+  the engine-off phases), and the medians of the steps that did and did not;
 - the time to simulate one cold NEDC at dt = 0.1 s with `simulate` (the offline path: input
   sampling, every step, recording of every channel), median of three runs.
 
@@ -69,20 +69,20 @@ def time_steps(
     model: Model, state: State, inputs: list[Inputs], dt_s: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Wall time of each step [ns], the state carried from step to step, and whether each
-    step built its propagator (True) or reused the last one."""
+    step reused the last propagator (True) or solved its own."""
     times = np.empty(len(inputs), dtype=np.int64)
-    rebuilt = np.empty(len(inputs), dtype=bool)
+    reused = np.empty(len(inputs), dtype=bool)
     clock = time.perf_counter_ns
     step = model.step
-    before = model.propagator_rebuilds
+    before = model.step_counts["reused"]
     for k, u in enumerate(inputs):
         t0 = clock()
         state, _ = step(state, u, dt_s)
         times[k] = clock() - t0
-        after = model.propagator_rebuilds
-        rebuilt[k] = after != before
+        after = model.step_counts["reused"]
+        reused[k] = after != before
         before = after
-    return times, rebuilt
+    return times, reused
 
 
 def timer_overhead_ns(samples: int = 20_000) -> float:
@@ -118,7 +118,7 @@ def run(quick: bool) -> Report:
     inputs = step_inputs(vehicle, dt_s, n)
     start = State.uniform(ZERO_DEGC_K + LAP_AMBIENTS_DEGC[0])
     time_steps(model, start, inputs[: min(n, 2_000)], dt_s)  # warm caches and allocators
-    times_ns, rebuilt = time_steps(model, start, inputs, dt_s)
+    times_ns, reused = time_steps(model, start, inputs, dt_s)
     times_us = times_ns / 1e3
     median_us = float(np.median(times_us))
     p99_us = float(np.percentile(times_us, 99.0))
@@ -136,13 +136,13 @@ def run(quick: bool) -> Report:
     for name, mask in (
         ("engine_running", running),
         ("engine_off", ~running),
-        ("rebuild", rebuilt),
-        ("reuse", ~rebuilt),
+        ("reused", reused),
+        ("solved", ~reused),
     ):
         if mask.any():
             report.figures[f"model_step_median_{name}_us"] = float(np.median(times_us[mask]))
-    # Steps that reused the last propagator (same conductances and dt; the result is the same).
-    report.figures["propagator_reuse_share"] = float(np.mean(~rebuilt))
+    # Steps that reused the last propagator (pumps standing, same conductances and dt).
+    report.figures["propagator_reuse_share"] = float(np.mean(reused))
     report.figures["timer_overhead_us"] = timer_overhead_ns() / 1e3
     report.figures["real_time_factor"] = dt_s / (median_us * 1e-6) if median_us > 0 else math.inf
     report.check("nedc_simulation_s", nedc_s, "s", "<=", TARGET_NEDC_S)

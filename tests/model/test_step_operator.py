@@ -49,7 +49,8 @@ def dense_step(cond, src, g, s, x0, h):
     return (4.0 / h) * y - x0, 2.0 * y
 
 
-def test_one_step_is_the_trapezoidal_rule_on_the_augmented_system() -> None:
+@pytest.mark.parametrize("path", ["reusable", "direct"])
+def test_one_step_is_the_trapezoidal_rule_on_the_augmented_system(path: str) -> None:
     rng = np.random.default_rng(3)
     op, cond, src, rows, capacity = random_operator(rng)
     for _ in range(20):
@@ -57,8 +58,12 @@ def test_one_step_is_the_trapezoidal_rule_on_the_augmented_system() -> None:
         s = rng.uniform(-5.0, 5.0, 2)
         temps = rng.uniform(250.0, 400.0, N)
         h = 0.1  # h * max A_ii stays below one: no sub-steps
-        x1, integrals, e1, e0, substeps = op.step(temps.tolist(), g.tolist(), s.tolist(), h)
-        ref_x1, ref_int = dense_step(cond, src, g, s, np.append(temps, 1.0), h)
+        x0 = np.append(temps, 1.0)
+        if path == "reusable":
+            x1, integrals, e1, e0, substeps = op.step(temps.tolist(), g.tolist(), s.tolist(), h)
+        else:
+            x1, integrals, e1, e0, substeps = op.direct(x0, g.tolist(), s.tolist(), h)
+        ref_x1, ref_int = dense_step(cond, src, g, s, x0, h)
         assert substeps == 1
         # Two ways of solving a well-conditioned 5 x 5 system: they differ by round-off.
         np.testing.assert_allclose(x1, ref_x1, rtol=1e-13)
@@ -68,13 +73,17 @@ def test_one_step_is_the_trapezoidal_rule_on_the_augmented_system() -> None:
         assert e0 == pytest.approx(capacity @ temps, rel=1e-15)
 
 
-def test_a_long_step_is_split_into_sub_steps_that_compose() -> None:
+@pytest.mark.parametrize("path", ["reusable", "direct"])
+def test_a_long_step_is_split_into_sub_steps_that_compose(path: str) -> None:
     rng = np.random.default_rng(5)
     op, cond, src, _, _ = random_operator(rng)
     g, s = [5.0, 5.0, 5.0], [1.0, 2.0]
     temps = [300.0, 320.0, 340.0, 360.0]
     dt = 8.0
-    x1, _, _, _, substeps = op.step(temps, g, s, dt)
+    if path == "reusable":
+        x1, _, _, _, substeps = op.step(temps, g, s, dt)
+    else:
+        x1, _, _, _, substeps = op.direct(np.append(temps, 1.0), g, s, dt)
     assert substeps > 1
     x = np.append(temps, 1.0)
     for _ in range(substeps):
@@ -88,7 +97,7 @@ def vehicle_params():
 
 
 def steps_of_a_drive() -> list[Inputs]:
-    """Engine off, idle, a steady cruise and a ramp: reuse and rebuild both happen."""
+    """Engine off, idle, a steady cruise, a ramp, engine off again at another ambient."""
     out = [Inputs(0.0, 0.0, 0.0, AMBIENT_K, False)] * 20
     out += [Inputs(800 * RPM, 1e5, 0.0, AMBIENT_K, True)] * 20
     out += [Inputs(2000 * RPM, 6e5, 50 / 3.6, AMBIENT_K, True)] * 20
@@ -117,8 +126,11 @@ def test_reusing_the_propagator_never_changes_a_result(vehicle_params, with_effe
         assert got[0][1:] == expected[0][1:]
         assert got[1] == expected[1]
         state = got[0]
-    rebuilds = model.propagator_rebuilds
-    assert 5 <= rebuilds < len(drive) // 2, "steady phases reuse, the ramp rebuilds"
+    counts = model.step_counts
+    standing = sum(not u.engine_running for u in drive)
+    assert counts["direct"] == len(drive) - standing, "a running pump: solved directly"
+    # Engine off: built once, reused in both phases (ambient is a source: no rebuild).
+    assert counts["rebuilt"] == 1 and counts["reused"] == standing - 1
 
 
 def test_effects_act_through_both_parts_of_the_step(vehicle_params) -> None:

@@ -20,13 +20,19 @@ linear in z = [T0; 1; s]. The operator builds one matrix Q(g, h) with out = Q z 
 F integral; c.T1; c.T0] (F: the caller's rows of boundary conductances, c: capacities), so a
 step is one matrix-vector product once Q is known. Q depends on the conductance weights and
 h only; it is kept for the last (dt, g) and reused when the next step has exactly the same
-ones (engine off with the pumps standing, a steady operating point with the thermostat
-still): the same floating-point values give the same Q, so a step's result never depends on
+ones: the same floating-point values give the same Q, so a step's result never depends on
 what was cached before it (bit for bit, see tests/model/test_step_operator.py).
+
+Building Q costs more than solving one step (a solve with n + 1 + Ps right-hand sides and a
+product), so it pays only where the conductances repeat: the model uses it with both pumps
+standing and `direct` otherwise, which assembles the augmented matrix (2/h) I + A from all
+weights in one product, solves it for the one state and maps [y; T0] to the same outputs.
+Both are the same trapezoidal step, equal to round-off.
 
 When h * max_i A_ii > 1 the step is split into 2**s sub-steps composed by repeated squaring
 of the one-sub-step propagator (Pade(1,1) scaling and squaring); every sub-step then keeps the
-propagator non-negative with row sums at most one. This path builds its matrices each time.
+propagator non-negative with row sums at most one. This path builds its matrices each time
+(for either entry point: the decision uses the same bound of max_i A_ii).
 """
 
 from __future__ import annotations
@@ -125,9 +131,19 @@ class StepOperator:
         d[n1 + self._rows + 1, :n] = capacity
         self._d = d
         self._per_h: dict[float, tuple[FloatArray, FloatArray]] = {}
+        # The direct step: the whole augmented matrix (2/h) I + A from one product of its
+        # weights [2/h, conductances, sources], one solve for y, one product for the outputs.
+        nf = n1 * n1
+        full = np.zeros((1 + self.n_conductance + self.n_source, nf + 1))
+        full[0, :nf] = np.eye(n1).ravel()
+        full[1 : 1 + self.n_conductance, :nf] = self._aug_conductance.reshape(-1, nf)
+        full[1 + self.n_conductance :, :nf] = self._aug_source.reshape(-1, nf)
+        full[1 : 1 + self.n_conductance, nf] = stack[1:, n * n]
+        self._full = full
+        self._direct_h: dict[float, FloatArray] = {}
         # The last Q with its key (dt, conductance weights), replaced as one tuple.
         self._last: tuple[float, list[float], FloatArray] = (math.nan, [], d)
-        self.rebuilds = 0  # how often Q was built: a figure for the benchmark, not a result
+        self._counts = [0, 0, 0]  # reused, rebuilt, direct: figures, not results
 
     def _h_terms(self, h: float) -> tuple[FloatArray, FloatArray]:
         """G_h = [I | 0 | -(h/2) sigma] and the left factor L_h of Q = L_h K^-1 G_h + D."""
@@ -145,6 +161,42 @@ class StepOperator:
                 self._per_h.clear()
             terms = self._per_h[h] = (g, left)
         return terms
+
+    def counts(self) -> dict[str, int]:
+        reused, rebuilt, direct = self._counts
+        return {"reused": reused, "rebuilt": rebuilt, "direct": direct}
+
+    def direct(
+        self, x0: FloatArray, conductance_w: list[float], source_w: list[float], dt_s: float
+    ) -> tuple[FloatArray, list[float], float, float, int]:
+        """The same step as `step` computed without building Q (nothing kept): x0 = [T0; 1].
+
+        Equal to `step` to round-off; a caller picks one of the two by its arguments alone.
+        """
+        self._counts[2] += 1
+        n, n1 = self._n, self._n + 1
+        nf = n1 * n1
+        flat = np.dot(np.array([2.0 / dt_s, *conductance_w, *source_w]), self._full)
+        rate = float(flat[nf])
+        if rate * dt_s > 1.0:
+            return self._squared(x0[:n].tolist(), conductance_w, source_w, dt_s, rate)
+        y = solve1(flat[:nf].reshape(n1, n1), x0)
+        post = self._direct_h.get(dt_s)
+        if post is None:
+            r = self._rows
+            post = np.zeros((n1 + r + 2, 2 * n1))
+            post[:n1, :n1] = (4.0 / dt_s) * np.eye(n1)
+            post[:n1, n1:] = -np.eye(n1)
+            post[n1 : n1 + r, :n] = 2.0 * self._integral_rows
+            post[n1 + r, :n] = (4.0 / dt_s) * self._capacity
+            post[n1 + r, n1 : n1 + n] = -self._capacity
+            post[n1 + r + 1, n1 : n1 + n] = self._capacity
+            if len(self._direct_h) >= 8:
+                self._direct_h.clear()
+            self._direct_h[dt_s] = post
+        out = np.dot(post, np.concatenate((y, x0)))
+        tail = out[n1:].tolist()
+        return out[:n1], tail[: self._rows], tail[-2], tail[-1], 1
 
     def step(
         self, temps: list[float], conductance_w: list[float], source_w: list[float], dt_s: float
@@ -167,7 +219,9 @@ class StepOperator:
             q = np.dot(left, solve(k, g))
             q += self._d
             self._last = (dt_s, conductance_w, q)
-            self.rebuilds += 1
+            self._counts[1] += 1
+        else:
+            self._counts[0] += 1
         out = np.dot(q, np.array([*temps, 1.0, *source_w]))
         n1 = self._n + 1
         tail = out[n1:].tolist()

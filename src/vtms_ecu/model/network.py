@@ -19,11 +19,12 @@ most one, so temperatures neither oscillate nor overshoot at any dt, and the err
 order in h. The heat crossing each boundary is integrated with the same rule, so stored
 energy equals heat in minus heat out to round-off.
 
-The step evaluates the physical laws in plain floats and hands two weight vectors to the
-step operator (model/linalg.py): conductances (W/K, they set L) and sources (W, they set b).
-The operator keeps the propagator of the last step and reuses it while the conductances and
-dt are exactly equal, as they are with the engine off or at a steady operating point with
-the thermostat still; only b is then new, and the step costs one matrix-vector product.
+The step evaluates the physical laws in plain floats (model/laws.py) and hands two weight
+vectors to the step operator (model/linalg.py): conductances (W/K, they set L) and sources
+(W, they set b). With both pumps standing (engine off) the conductances do not change from
+step to step: the operator keeps the propagator and reuses it while they and dt are exactly
+equal; only b is then new, and the step costs one matrix-vector product. With a pump running
+the step is one direct solve of the augmented system.
 """
 
 from __future__ import annotations
@@ -125,9 +126,10 @@ class StepInfo(NamedTuple):
 class Model:
     """The network of one vehicle, precompiled from its parameters.
 
-    `step` is pure: its result depends on its arguments only. The step operator keeps the
-    last discretised propagator and reuses it when the next step's conductances and dt are
-    exactly the same (model/linalg.py); that changes the time a step takes, never its result.
+    `step` is pure: its result depends on its arguments only. With both pumps standing the
+    step operator keeps the discretised propagator and reuses it while the conductances and dt
+    are exactly the same (model/linalg.py); that changes the time a step takes, never its
+    result. With a pump running the step is solved directly.
     """
 
     def __init__(self, params: ThermalParams) -> None:
@@ -296,9 +298,10 @@ class Model:
         self._thermostat = th
 
     @property
-    def propagator_rebuilds(self) -> int:
-        """Steps so far that built their propagator (the others reused the last one)."""
-        return self._op.rebuilds
+    def step_counts(self) -> dict[str, int]:
+        """Steps so far by how they were computed: `reused` the last propagator, `rebuilt` it
+        (both pumps standing), or solved `direct` (a pump running). A figure, not a result."""
+        return self._op.counts()
 
     @property
     def total_capacity_J_per_K(self) -> float:
@@ -436,7 +439,18 @@ class Model:
                     if to_column:
                         sw.append(value)
 
-        x1, (amb_int, rad_int), energy_1, energy_0, substeps = self._op.step(temps, cw, sw, dt_s)
+        # With both pumps standing the conductances stay the same from step to step: build
+        # the propagator once and reuse it. Running, they follow the engine speed, which real
+        # inputs hardly ever repeat exactly: solve the step directly (cheaper than a rebuild).
+        # The choice depends on the arguments only, so the step stays a pure function.
+        if m_pump > 0.0 or m_oil > 0.0:
+            x1, (amb_int, rad_int), energy_1, energy_0, substeps = self._op.direct(
+                state.x, cw, sw, dt_s
+            )
+        else:
+            x1, (amb_int, rad_int), energy_1, energy_0, substeps = self._op.step(
+                temps, cw, sw, dt_s
+            )
         radiator_J = g_rad * (rad_int - t_amb * dt_s)
         ambient_J = amb_int - self._amb_total * t_amb * dt_s
         heat_in_J = (wall_W + friction) * dt_s
