@@ -154,3 +154,41 @@ def test_effects_act_through_both_parts_of_the_step(vehicle_params) -> None:
     # Both sides are the same trapezoidal integral: equal to round-off (1e-9 of ~3e4 J).
     assert unaccounted_J == pytest.approx(effect_J, rel=1e-9)
     assert state.temps_K[CRANKCASE] < ref.temps_K[CRANKCASE] - 0.5
+
+
+def test_simulate_records_every_step_as_the_step_returns_it(vehicle_params) -> None:
+    from vtms_ecu.model.network import StepInfo
+    from vtms_ecu.model.simulate import FLOW_CHANNELS, Trace, simulate
+
+    assert StepInfo._fields[: len(FLOW_CHANNELS)] == FLOW_CHANNELS
+    drive = steps_of_a_drive()
+    n = len(drive)
+    dt = 0.1
+    time_s = np.arange(n + 1) * dt
+    trace = Trace(
+        time_s=time_s,
+        engine_speed_rad_s=np.array([u.engine_speed_rad_s for u in drive] + [0.0]),
+        bmep_Pa=np.array([u.bmep_Pa for u in drive] + [0.0]),
+        vehicle_speed_m_s=np.array([u.vehicle_speed_m_s for u in drive] + [0.0]),
+        engine_running=np.array([u.engine_running for u in drive] + [False]),
+        temp_ambient_K=np.full(n + 1, AMBIENT_K),
+    )
+    model = Model(vehicle_params)
+    result = simulate(model, trace, dt, State.uniform(AMBIENT_K))
+    state = State.uniform(AMBIENT_K)
+    mid = (np.arange(n) + 0.5) * dt
+    for k in range(n):
+        u = Inputs(
+            float(np.interp(mid[k], time_s, trace.engine_speed_rad_s)),
+            float(np.interp(mid[k], time_s, trace.bmep_Pa)),
+            float(np.interp(mid[k], time_s, trace.vehicle_speed_m_s)),
+            AMBIENT_K,
+            bool(trace.engine_running[k]),
+        )
+        state, info = model.step(state, u, dt)
+        assert np.array_equal(result.temps_K[k + 1], state.temps_K)
+        assert result.opening[k + 1] == state.opening
+        assert result.pellet_K[k + 1] == state.pellet_K
+        for name in FLOW_CHANNELS:
+            assert result.channels[name][k + 1] == getattr(info, name)
+    assert result.stored_J[-1] == pytest.approx(model.stored_energy_J(state, AMBIENT_K), rel=1e-9)

@@ -103,34 +103,29 @@ def simulate(model: Model, trace: Trace, dt_s: float, initial: State | None = No
     fan = _held(trace.fan_duty, last, steps)
 
     state = initial if initial is not None else State.uniform(float(trace.temp_ambient_K[0]))
-    temps = np.empty((steps + 1, len(NODES)))
-    opening = np.empty(steps + 1)
-    pellet = np.empty(steps + 1)
-    chans = np.empty((steps, len(FLOW_CHANNELS)))
-    energy = np.empty((steps, 3))
-    temps[0], opening[0], pellet[0] = state.temps_K, state.opening, state.pellet_K
+    # Per step only list appends; the arrays are made once at the end (same values).
+    xs = [state.x]
+    pellets = [state.pellet_K]
+    openings = [state.opening]
+    infos = []
     speed_l, bmep_l, vspeed_l, amb_l, run_l = (
         a.tolist() for a in (speed, bmep, vspeed, amb, running)
     )
+    step = model.step
     for k in range(steps):
         inputs = Inputs(speed_l[k], bmep_l[k], vspeed_l[k], amb_l[k], run_l[k], pump[k], fan[k])
-        state, info = model.step(state, inputs, dt_s)
-        temps[k + 1], opening[k + 1], pellet[k + 1] = state.temps_K, state.opening, state.pellet_K
-        chans[k] = (
-            info.mdot_coolant_kg_s,
-            info.mdot_radiator_kg_s,
-            info.mdot_bypass_kg_s,
-            info.mdot_heater_kg_s,
-            info.mdot_oil_kg_s,
-            info.mdot_air_kg_s,
-            info.fan_duty,
-            info.fuel_power_W,
-            info.wall_heat_W,
-            info.friction_heat_W,
-            info.radiator_heat_W,
-            info.ambient_heat_W,
-        )
-        energy[k] = (info.heat_in_J, info.rejected_J, info.stored_J)
+        state, info = step(state, inputs, dt_s)
+        xs.append(state.x)
+        pellets.append(state.pellet_K)
+        openings.append(state.opening)
+        infos.append(info)
+    temps = np.array(xs)[:, : len(NODES)]
+    opening = np.array(openings)
+    pellet = np.array(pellets)
+    # StepInfo's fields: FLOW_CHANNELS first, then heat_in_J, rejected_J, stored_J.
+    per_step = np.array(infos, dtype=np.float64)
+    chans = per_step[:, : len(FLOW_CHANNELS)]
+    energy = per_step[:, len(FLOW_CHANNELS) : len(FLOW_CHANNELS) + 3]
     chans = np.vstack([chans[:1], chans])
     cumulative = np.vstack([np.zeros((1, 3)), np.cumsum(energy, axis=0)])
     return Result(
