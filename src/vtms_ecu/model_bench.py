@@ -11,7 +11,8 @@
 - the share of those steps that reused the previous step's propagator (both pumps standing:
   the engine-off phases), and the medians of the steps that did and did not;
 - the time to simulate one cold NEDC at dt = 0.1 s with `simulate` (the offline path: input
-  sampling, every step, recording of every channel), median of three runs.
+  sampling, every step, recording of every channel), median of three runs: wall time against
+  the target, and the process's CPU time beside it.
 
 The machine is shared: the report carries the 1-minute load average next to the figures.
 """
@@ -95,19 +96,21 @@ def timer_overhead_ns(samples: int = 20_000) -> float:
     return float(np.median(times))
 
 
-def time_nedc(vehicle: Vehicle, runs: int) -> tuple[float, int]:
-    """Median wall time of `simulate` over a cold NEDC at 20 degC and dt 0.1 s [s], and steps."""
+def time_nedc(vehicle: Vehicle, runs: int) -> tuple[float, float, int]:
+    """`simulate` over a cold NEDC at 20 degC and dt 0.1 s: median wall time [s], median CPU
+    time of this process [s] (what the load on a shared machine does not inflate), steps."""
     ambient_K = ZERO_DEGC_K + 20.0
     trace = cycle_trace(vehicle, "nedc", ambient_K)
     model = Model(vehicle.thermal)
-    walls = []
+    walls, cpus = [], []
     steps = 0
     for _ in range(runs):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         result = simulate(model, trace, NEDC_DT_S, State.uniform(ambient_K))
         walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
         steps = len(result.time_s) - 1
-    return float(np.median(walls)), steps
+    return float(np.median(walls)), float(np.median(cpus)), steps
 
 
 def run(quick: bool) -> Report:
@@ -122,7 +125,7 @@ def run(quick: bool) -> Report:
     times_us = times_ns / 1e3
     median_us = float(np.median(times_us))
     p99_us = float(np.percentile(times_us, 99.0))
-    nedc_s, nedc_steps = time_nedc(vehicle, 1 if quick else NEDC_RUNS)
+    nedc_s, nedc_cpu_s, nedc_steps = time_nedc(vehicle, 1 if quick else NEDC_RUNS)
 
     report = Report("model")
     report.figures["vehicle"] = vehicle.id
@@ -146,6 +149,7 @@ def run(quick: bool) -> Report:
     report.figures["timer_overhead_us"] = timer_overhead_ns() / 1e3
     report.figures["real_time_factor"] = dt_s / (median_us * 1e-6) if median_us > 0 else math.inf
     report.check("nedc_simulation_s", nedc_s, "s", "<=", TARGET_NEDC_S)
+    report.figures["nedc_simulation_cpu_s"] = nedc_cpu_s
     report.figures["nedc_steps"] = nedc_steps
     report.figures["load_average_1min"] = os.getloadavg()[0]
     report.figures["quick"] = quick
