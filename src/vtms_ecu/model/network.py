@@ -387,8 +387,8 @@ class Model:
         )
         g_rad = radiator_conductance_W_per_K(self._radiator_k, m_rad, m_air) if m_rad > 0.0 else 0.0
 
-        # Conductance weights (W/K): the step operator reuses its propagator while they stay.
-        # They are a function of these four flows alone: the same flows, the same list.
+        # Conductance weights (W/K, they set L): a function of these four flows alone, so the
+        # same flows give the same list (kept from the last step that had them).
         if m_pump > 0.0 or m_oil > 0.0:
             flows = (m_pump, m_oil, m_rad, g_rad)
             last_flows, cw = self._last_weights
