@@ -11,7 +11,7 @@
 - the share of those steps that reused the previous step's propagator (both pumps standing:
   the engine-off phases), and the medians of the steps that did and did not;
 - the time to simulate one cold NEDC at dt = 0.1 s with `simulate` (the offline path: input
-  sampling, every step, recording of every channel), median of three runs: wall time against
+  sampling, every step, recording of every channel), median of five runs: wall time against
   the target, and the process's CPU time beside it.
 
 The machine is shared: the report carries the 1-minute load average next to the figures.
@@ -34,7 +34,7 @@ from vtms_ecu.vehicle import Vehicle, load_vehicle
 STEPS = 100_000
 QUICK_STEPS = 2_000
 NEDC_DT_S = 0.1
-NEDC_RUNS = 3
+NEDC_RUNS = 5
 TARGET_STEP_MEDIAN_US = 30.0
 TARGET_NEDC_S = 1.0
 # Ambient of the successive laps [degC]: the first lap starts cold at the first of them.
