@@ -8,10 +8,11 @@
   the hybrid's engine-off phases and fuel cut-off, the thermostat opening and regulating, and
   the ambient temperature changing from lap to lap (so neither the state nor the inputs are
   frozen); from it the real-time factor dt / median step;
-- the share of those steps that reused the previous step's propagator (bit-identical
-  results; engine off, or a steady operating point with the thermostat still);
+- the share of those steps that reused the previous step's propagator (both pumps standing:
+  the engine-off phases), and the medians of the steps that did and did not;
 - the time to simulate one cold NEDC at dt = 0.1 s with `simulate` (the offline path: input
-  sampling, every step, recording of every channel), median of three runs.
+  sampling, every step, recording of every channel), median of five runs: wall time against
+  the target, and the process's CPU time beside it.
 
 The machine is shared: the report carries the 1-minute load average next to the figures.
 """
@@ -33,7 +34,7 @@ from vtms_ecu.vehicle import Vehicle, load_vehicle
 STEPS = 100_000
 QUICK_STEPS = 2_000
 NEDC_DT_S = 0.1
-NEDC_RUNS = 3
+NEDC_RUNS = 5
 TARGET_STEP_MEDIAN_US = 30.0
 TARGET_NEDC_S = 1.0
 # Ambient of the successive laps [degC]: the first lap starts cold at the first of them.
@@ -69,20 +70,20 @@ def time_steps(
     model: Model, state: State, inputs: list[Inputs], dt_s: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Wall time of each step [ns], the state carried from step to step, and whether each
-    step built its propagator (True) or reused the last one."""
+    step reused the last propagator (True) or solved its own."""
     times = np.empty(len(inputs), dtype=np.int64)
-    rebuilt = np.empty(len(inputs), dtype=bool)
+    reused = np.empty(len(inputs), dtype=bool)
     clock = time.perf_counter_ns
     step = model.step
-    before = model.propagator_rebuilds
+    before = model.step_counts["reused"]
     for k, u in enumerate(inputs):
         t0 = clock()
         state, _ = step(state, u, dt_s)
         times[k] = clock() - t0
-        after = model.propagator_rebuilds
-        rebuilt[k] = after != before
+        after = model.step_counts["reused"]
+        reused[k] = after != before
         before = after
-    return times, rebuilt
+    return times, reused
 
 
 def timer_overhead_ns(samples: int = 20_000) -> float:
@@ -95,19 +96,21 @@ def timer_overhead_ns(samples: int = 20_000) -> float:
     return float(np.median(times))
 
 
-def time_nedc(vehicle: Vehicle, runs: int) -> tuple[float, int]:
-    """Median wall time of `simulate` over a cold NEDC at 20 degC and dt 0.1 s [s], and steps."""
+def time_nedc(vehicle: Vehicle, runs: int) -> tuple[float, float, int]:
+    """`simulate` over a cold NEDC at 20 degC and dt 0.1 s: median wall time [s], median CPU
+    time of this process [s] (what the load on a shared machine does not inflate), steps."""
     ambient_K = ZERO_DEGC_K + 20.0
     trace = cycle_trace(vehicle, "nedc", ambient_K)
     model = Model(vehicle.thermal)
-    walls = []
+    walls, cpus = [], []
     steps = 0
     for _ in range(runs):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         result = simulate(model, trace, NEDC_DT_S, State.uniform(ambient_K))
         walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
         steps = len(result.time_s) - 1
-    return float(np.median(walls)), steps
+    return float(np.median(walls)), float(np.median(cpus)), steps
 
 
 def run(quick: bool) -> Report:
@@ -118,11 +121,11 @@ def run(quick: bool) -> Report:
     inputs = step_inputs(vehicle, dt_s, n)
     start = State.uniform(ZERO_DEGC_K + LAP_AMBIENTS_DEGC[0])
     time_steps(model, start, inputs[: min(n, 2_000)], dt_s)  # warm caches and allocators
-    times_ns, rebuilt = time_steps(model, start, inputs, dt_s)
+    times_ns, reused = time_steps(model, start, inputs, dt_s)
     times_us = times_ns / 1e3
     median_us = float(np.median(times_us))
     p99_us = float(np.percentile(times_us, 99.0))
-    nedc_s, nedc_steps = time_nedc(vehicle, 1 if quick else NEDC_RUNS)
+    nedc_s, nedc_cpu_s, nedc_steps = time_nedc(vehicle, 1 if quick else NEDC_RUNS)
 
     report = Report("model")
     report.figures["vehicle"] = vehicle.id
@@ -136,16 +139,17 @@ def run(quick: bool) -> Report:
     for name, mask in (
         ("engine_running", running),
         ("engine_off", ~running),
-        ("rebuild", rebuilt),
-        ("reuse", ~rebuilt),
+        ("reused", reused),
+        ("solved", ~reused),
     ):
         if mask.any():
             report.figures[f"model_step_median_{name}_us"] = float(np.median(times_us[mask]))
-    # Steps that reused the last propagator (same conductances and dt; the result is the same).
-    report.figures["propagator_reuse_share"] = float(np.mean(~rebuilt))
+    # Steps that reused the last propagator (pumps standing, same conductances and dt).
+    report.figures["propagator_reuse_share"] = float(np.mean(reused))
     report.figures["timer_overhead_us"] = timer_overhead_ns() / 1e3
     report.figures["real_time_factor"] = dt_s / (median_us * 1e-6) if median_us > 0 else math.inf
     report.check("nedc_simulation_s", nedc_s, "s", "<=", TARGET_NEDC_S)
+    report.figures["nedc_simulation_cpu_s"] = nedc_cpu_s
     report.figures["nedc_steps"] = nedc_steps
     report.figures["load_average_1min"] = os.getloadavg()[0]
     report.figures["quick"] = quick
