@@ -16,6 +16,8 @@ from vtms_ecu.errors import VtmsError
 SUBCOMMANDS: dict[str, str] = {
     "simulate": "simulate",
     "bench": "bench",
+    "config": "config",
+    "doctor": "doctor",
     # further subcommands: one line each, "name": "module under vtms_ecu.cli"
 }
 
