@@ -50,7 +50,6 @@ EXIT_CLOCK = 8
 SYS_CLASS_NET = Path("/sys/class/net")
 ARPHRD_CAN = 280  # include/uapi/linux/if_arp.h
 IFF_UP = 0x1
-IFF_RUNNING = 0x40
 CLOCK_FLOOR_S = datetime(2024, 1, 1, tzinfo=timezone.utc).timestamp()
 CLOCK_CEILING_S = datetime(2100, 1, 1, tzinfo=timezone.utc).timestamp()
 MONOTONIC_RESOLUTION_MAX_S = 1e-3
@@ -125,7 +124,8 @@ def _check_netdev(
     if not flags & IFF_UP:
         detail = f"{channel} is down (ip link set {channel} up, or deploy/can-up.sh {channel})"
         return [_fail(name, detail, EXIT_INTERFACE_DOWN)]
-    if not flags & IFF_RUNNING:
+    # sysfs "flags" holds the administrative flags only; the carrier is a file of its own.
+    if _read(dev / "carrier") != "1":
         detail = f"{channel} is up but has no carrier (bus-off, or no transceiver power)"
         return [_fail(name, detail, EXIT_INTERFACE_DOWN)]
     checks = [_ok(name, f"{channel} exists, is a CAN interface and is up")]
@@ -345,6 +345,9 @@ def exit_code(checks: list[Check]) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    from vtms_ecu.service.lean import import_can_lean
+
+    import_can_lean()  # python-can without its MF4 extras: doctor loads what the daemon loads
     try:
         config = load_config(args.config, cli=parse_overrides(args.set))
     except VtmsError as exc:

@@ -84,6 +84,10 @@ def run(args: argparse.Namespace) -> int:
     link = BusLink(lambda: open_bus(spec), clock, name=spec.describe())
     link.open()
     daemon = Daemon(core, link, clock, notifier=Notifier())
+    if config.metrics:  # imported only when on: otherwise no prometheus_client, no socket
+        from vtms_ecu.service.metrics import attach_metrics
+
+        attach_metrics(daemon, config.metrics_port)
     until = None
     if args.duration is not None:
         until = clock.now_ns() + round(args.duration * 1e9)

@@ -20,6 +20,7 @@ Metrics (``vtms_`` prefix; SI units as Prometheus names them)::
     vtms_service_mode                          gauge    0 init, 1 normal, 2 degraded, 3 fallback
     vtms_service_mode_state{vtms_service_mode} stateset the mode by name
     vtms_fault{flag}                           gauge    1 while the FaultFlags bit is set
+    vtms_bus_events_total{event}               counter  bus opens, reopens, bus-off, errors, sent
     vtms_uptime_seconds                        gauge    time since the service started
     process_*                                  the process's CPU, memory and file descriptors
 """
@@ -32,6 +33,7 @@ import threading
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
+from typing import TYPE_CHECKING
 from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
 
 from prometheus_client import CollectorRegistry, ProcessCollector, make_wsgi_app
@@ -46,7 +48,17 @@ from prometheus_client.registry import Collector
 from vtms_ecu.canio.faults import FaultFlag, ServiceMode
 from vtms_ecu.errors import ConfigError
 
-__all__ = ["METRICS_ADDRESS", "MetricsServer", "MetricsSnapshot", "start_metrics"]
+if TYPE_CHECKING:
+    from vtms_ecu.service.daemon import Daemon
+
+__all__ = [
+    "METRICS_ADDRESS",
+    "MetricsServer",
+    "MetricsSnapshot",
+    "attach_metrics",
+    "snapshot_of",
+    "start_metrics",
+]
 
 #: The endpoint listens on the loopback address only; it is not configurable on purpose.
 METRICS_ADDRESS = "127.0.0.1"
@@ -72,6 +84,8 @@ class MetricsSnapshot:
     qualifiers: Mapping[str, int] = field(default_factory=lambda: _EMPTY)
     mode: int = int(ServiceMode.INIT)
     faults: int = 0
+    #: bus event ("reopens", "bus_off", "send_errors", "sent", ...) -> count
+    bus: Mapping[str, int] = field(default_factory=lambda: _EMPTY)
     uptime_s: float = 0.0
 
 
@@ -127,6 +141,12 @@ class ServiceCollector(Collector):
         for flag in FaultFlag:
             faults.add_metric((flag.name or str(flag.value),), 1 if snap.faults & flag else 0)
         yield faults
+        bus = CounterMetricFamily(
+            "vtms_bus_events", "Bus opens, reopens, bus-off, errors, frames sent", labels=("event",)
+        )
+        for event, count in sorted(snap.bus.items()):
+            bus.add_metric((event,), count)
+        yield bus
         yield GaugeMetricFamily(
             "vtms_uptime_seconds", "Time since the service started", snap.uptime_s
         )
@@ -196,4 +216,69 @@ def start_metrics(port: int, snapshot: Callable[[], MetricsSnapshot]) -> Metrics
     ProcessCollector(registry=registry)
     server = MetricsServer(registry, port)
     log.info("metrics on http://%s:%d/metrics", *server.address)
+    return server
+
+
+# --- wiring into the daemon ----------------------------------------------------------------
+
+#: The published temperatures' qualifier fields -> the DBC signal they qualify.
+QUALIFIED_SIGNALS = {
+    "stagnant_coolant": "StagnantCoolantTemp",
+    "valve_bridge": "ValveBridgeTemp",
+    "coolant_engine_out_model": "CoolantTempEngineOutModel",
+}
+#: How often the loop refreshes the snapshot the scrapes read [ns].
+SNAPSHOT_PERIOD_NS = 1_000_000_000
+
+
+def snapshot_of(daemon: Daemon, uptime_s: float) -> MetricsSnapshot:
+    """The daemon's state as metrics; called in the loop's thread (it reads live objects)."""
+    counters = daemon.all_counters()
+    status = daemon.core.status()
+    frames: dict[tuple[str, str], int] = {}
+    bus: dict[str, int] = {}
+    for key, count in counters.items():
+        parts = key.split(".")
+        if parts[0] == "rx" and len(parts) == 3:
+            frames[(parts[1], parts[2])] = count
+        elif parts[0] == "rx" and parts[1] in ("not_input", "error_frame", "remote_frame"):
+            frames[("none", parts[1])] = count
+        elif parts[0] == "bus" and len(parts) == 2:
+            bus[parts[1]] = count
+    return MetricsSnapshot(
+        loop_lag_s=status.loop_lag_ns / 1e9,
+        loop_lag_max_s=counters.get("loop.lag_max_ns", 0) / 1e9,
+        ticks=counters.get("tick.count", 0),
+        deadline_misses=counters.get("loop.deadline_missed", 0),
+        frames=MappingProxyType(frames),
+        qualifiers=MappingProxyType(
+            {
+                signal: int(getattr(status.qualifiers, name))
+                for name, signal in QUALIFIED_SIGNALS.items()
+            }
+        ),
+        mode=int(status.mode),
+        faults=int(status.faults),
+        bus=MappingProxyType(bus),
+        uptime_s=uptime_s,
+    )
+
+
+def attach_metrics(daemon: Daemon, port: int) -> MetricsServer:
+    """Start the endpoint and hook it into ``daemon``: the loop refreshes the snapshot once a
+    second (one reference swap, read by the scrape thread) and the stop closes the endpoint."""
+    latest = [MetricsSnapshot()]
+    start_ns: list[int] = []
+    next_ns = [0]
+
+    def on_tick(core: object, t_ns: int) -> None:
+        if not start_ns:
+            start_ns.append(t_ns)
+        if t_ns >= next_ns[0]:
+            next_ns[0] = t_ns + SNAPSHOT_PERIOD_NS
+            latest[0] = snapshot_of(daemon, (t_ns - start_ns[0]) / 1e9)
+
+    server = start_metrics(port, lambda: latest[0])
+    daemon.add_tick_hook(on_tick)
+    daemon.add_stop_hook(lambda core, t_ns: server.close())
     return server
