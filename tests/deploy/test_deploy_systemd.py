@@ -166,3 +166,28 @@ def test_bring_up_script_is_valid_posix_shell() -> None:
     usage = subprocess.run(["sh", str(script)], capture_output=True, text=True, check=False)
     assert usage.returncode != 0
     assert "usage" in usage.stderr
+
+
+NETWORKD = next(
+    (
+        p
+        for p in (Path("/usr/lib/systemd/systemd-networkd"), Path("/lib/systemd/systemd-networkd"))
+        if p.is_file()
+    ),
+    None,
+)
+
+
+@pytest.mark.skipif(NETWORKD is None, reason="systemd-networkd not installed")
+@pytest.mark.parametrize("name", ["80-vcan0.netdev", "80-vcan0.network", "80-can0.network"])
+def test_networkd_knows_every_key(name: str) -> None:
+    # networkd has no offline verifier; its parser's key table holds each "Section.Key" as a
+    # NUL-terminated string, so a misspelt key (which networkd would ignore) is caught here.
+    assert NETWORKD is not None
+    binary = NETWORKD.read_bytes()
+    keys = [k for k in directives(DEPLOY / "network" / name) if k.split(".")[0]]
+    assert keys
+    unknown = [k for k in keys if b"\0" + k.encode() + b"\0" not in binary]
+    assert unknown == []
+    if name.endswith(".netdev"):
+        assert b"\0vcan\0" in binary  # a netdev kind networkd can create
