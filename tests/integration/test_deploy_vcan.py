@@ -218,6 +218,8 @@ def test_service_notifies_ready_watchdog_and_stopping(installed: Path, tmp_path:
                 pings.append(ping[0])
             with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10) as r:
                 metrics = r.read().decode()
+            with socket.socket() as s:  # loopback only: another 127/8 address gets no answer
+                assert s.connect_ex(("127.0.0.2", port)) != 0
             proc.send_signal(signal.SIGTERM)
             signalled = time.monotonic()
             stopping, _ = listener.wait_for("STOPPING", STOP_TIMEOUT_S)
