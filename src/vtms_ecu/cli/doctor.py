@@ -16,8 +16,8 @@ still runs and prints its line, so one run shows everything that is wrong):
 
 SocketCAN interfaces are inspected through /sys/class/net and, when iproute2 is installed,
 ``ip -details -json link show`` (bit rate, bus state, restart-ms); then the bus is opened once
-with python-can, which also proves that the process may create CAN sockets. Other python-can
-interfaces are only opened.
+with python-can (unless the interface check already failed), which also proves that the
+process may create CAN sockets. Other python-can interfaces are only opened.
 """
 
 from __future__ import annotations
@@ -85,7 +85,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_config_file_option(p)
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="a command-line value for FIELD (repeatable), as `config show --set`",
+    )
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.set_defaults(run=run)
 
