@@ -23,6 +23,8 @@ SUBCOMMANDS: dict[str, str] = {
     "state": "state",
     "replay": "replay",
     "calibrate": "calibrate",
+    "config": "config",
+    "doctor": "doctor",
     # further subcommands: one line each, "name": "module under vtms_ecu.cli"
 }
 
