@@ -20,7 +20,7 @@ def _fleet(tmp_path: Path, recordings: list[Path], corrupt: bool = False) -> lis
     paths = [Path(shutil.copy(p, folder)) for p in recordings]
     if corrupt:
         # A table cut in the middle of a row, as a log whose writer died leaves it.
-        text = pd.read_parquet(paths[0]).to_csv(index=False)
+        text = paths[0].read_text()
         bad = folder / "cut.csv"
         bad.write_text(text[: len(text) // 3] + "12.5,abc,\n")
         paths.append(bad)

@@ -66,7 +66,7 @@ def write_recording(
     ambient_degC: float,
     plant_heat_scale: float = 1.0,
 ) -> Path:
-    """One generated recording as a `generic` table (Parquet or CSV by suffix)."""
+    """One generated recording as a `generic` CSV table (6 significant digits, as a logger)."""
     import pandas as pd
 
     trace = drive_trace(vehicle, duration_s, seed, ambient_degC)
@@ -90,10 +90,7 @@ def write_recording(
         }
     )
     path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix == ".csv":
-        table.to_csv(path, index=False)
-    else:
-        table.to_parquet(path, index=False)
+    table.to_csv(path, index=False, float_format="%.6g")
     return path
 
 
@@ -104,7 +101,7 @@ def write_fleet(
     duration_s: float,
     seed: int = 0,
     plant_heat_scale: float = 1.0,
-    suffix: str = ".parquet",
+    suffix: str = ".csv",
 ) -> list[Path]:
     """`count` recordings trip_0000... with ambients spread over -10..35 degC."""
     ambients = np.linspace(-10.0, 35.0, count) if count > 1 else np.array([20.0])

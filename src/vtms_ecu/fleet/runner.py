@@ -44,7 +44,11 @@ def fleet_client(
     """A client of an existing scheduler, or of a LocalCluster on 127.0.0.1 (all cores).
 
     One thread per worker: the model's time loop holds the GIL, so processes are what scale.
+    A worker-saturation of 1 gives each worker one recording at a time (no prefetch): a task
+    of minutes gains nothing from queueing on a worker, and a worker that dies then takes
+    only its own recording down with it (Dask counts every task on a dead worker as suspect).
     """
+    import dask
     from distributed import Client, LocalCluster
 
     if scheduler:
@@ -52,6 +56,7 @@ def fleet_client(
             yield client
         return
     with (
+        dask.config.set({"distributed.scheduler.worker-saturation": 1.0}),
         LocalCluster(
             n_workers=n_workers or os.cpu_count() or 1,
             threads_per_worker=1,
@@ -113,7 +118,7 @@ def run_job(
 
     out = os.path.abspath(out)
     rows: list[dict[str, object]] = []
-    futures: dict[Any, RecordingSpec] = {}
+    futures: dict[Any, tuple[RecordingSpec, str]] = {}
     digests: dict[str | None, str] = {}
     pending = []
     for spec in specs:
@@ -139,14 +144,21 @@ def run_job(
             pure=False,
             priority=len(pending) - rank,
         )
-        futures[fut] = spec
+        futures[fut] = (spec, fp)
     done = len(rows)
     for fut in as_completed(list(futures)):
-        spec = futures[fut]
+        spec, fp = futures[fut]
         try:
             row = fut.result()
         except Exception as exc:  # e.g. KilledWorker after allowed-failures
-            row = {**_identity(spec), "status": "failed", "reason": f"{type(exc).__name__}: {exc}"}
+            # The result lives on shared storage: a summary lost with a dead worker's memory
+            # after its partition was complete is read back from the marker.
+            stored = store.completed(out, spec.id, fp)
+            row = stored or {
+                **_identity(spec),
+                "status": "failed",
+                "reason": f"{type(exc).__name__}: {exc}",
+            }
         row["reused"] = False
         rows.append(row)
         done += 1

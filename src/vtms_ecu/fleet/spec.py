@@ -30,7 +30,6 @@ CAN_LOG_SUFFIXES = (".log", ".asc", ".blf", ".trc", ".mf4")
 DEFAULT_PRESET_BY_SUFFIX = {
     **{suffix: "can" for suffix in CAN_LOG_SUFFIXES},
     ".csv": "generic",
-    ".parquet": "generic",
 }
 MANIFEST_COLUMNS = ("path", "vehicle", "preset", "tags", "id")
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")

@@ -7,8 +7,9 @@ results equal single-recording results bit for bit.
 
 Tasks by name (`TASKS`); a job may also name any importable `module:function` of that shape.
 
-    model   the thermal model driven by the recording's measured inputs (a table in the
-            `generic` columns), compared with the measured coolant temperature where present
+    model   the thermal model driven by the recording's measured inputs (a table read by an
+            import preset of `vtms_ecu.recordings`: generic, carobd, kit-seat-leon), compared
+            with the measured coolant temperature where present
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ import importlib
 import math
 from collections.abc import Callable
 from functools import lru_cache
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -37,20 +37,6 @@ RPM = math.pi / 30.0  # rad/s per rpm
 KMH = 1.0 / 3.6  # m/s per km/h
 WARM_DEGC = 80.0  # the warm-up time is the time to reach this coolant temperature
 
-# The `generic` table columns (the import preset of the replay work), required and optional.
-GENERIC_REQUIRED = (
-    "time_s",
-    "engine_speed_rpm",
-    "bmep_bar",
-    "vehicle_speed_kmh",
-    "ambient_temp_degC",
-)
-GENERIC_OPTIONAL = (
-    "engine_running",
-    "coolant_pump_duty_pct",
-    "fan_duty_pct",
-    "coolant_engine_out_degC",
-)
 # Output columns, named as the DBC names the signals (the replay results use the same names).
 MEASURED = "CoolantTempEngineOut"
 MODEL = "CoolantTempEngineOutModel"
@@ -76,49 +62,19 @@ def cached_vehicle(path: str | None) -> Vehicle:
     return load_vehicle(path)
 
 
-def read_generic(path: str) -> pd.DataFrame:
-    """A measured table in the `generic` columns (CSV or Parquet), checked for use."""
-    import pandas as pd
-
-    p = Path(path)
-    try:
-        if p.suffix.lower() == ".parquet":
-            table = pd.read_parquet(p)
-        else:
-            table = pd.read_csv(p, skipinitialspace=True)
-    except FileNotFoundError as exc:
-        raise DataError(f"{p}: no such file") from exc
-    except Exception as exc:  # pandas/pyarrow raise many types for a damaged file
-        raise DataError(f"{p}: unreadable table ({type(exc).__name__}: {exc})") from exc
-    table.columns = [str(c).strip() for c in table.columns]
-    missing = [c for c in GENERIC_REQUIRED if c not in table.columns]
-    if missing:
-        raise DataError(f"{p}: missing column(s) {', '.join(missing)}")
-    columns = [c for c in (*GENERIC_REQUIRED, *GENERIC_OPTIONAL) if c in table.columns]
-    try:
-        table = table[columns].astype("float64")
-    except (TypeError, ValueError) as exc:
-        raise DataError(f"{p}: non-numeric values ({exc})") from exc
-    table = table.dropna(subset=list(GENERIC_REQUIRED))
-    if len(table) < 2:
-        raise DataError(f"{p}: fewer than two complete rows")
-    if not np.all(np.diff(table["time_s"].to_numpy()) > 0):
-        raise DataError(f"{p}: time_s does not increase strictly")
-    return table.reset_index(drop=True)
-
-
 def model_task(spec: RecordingSpec) -> tuple[pd.DataFrame, dict[str, object]]:
     """The model over one recording's measured inputs; the measured coolant where present."""
     from vtms_ecu.model.network import Model, State
     from vtms_ecu.model.simulate import simulate
+    from vtms_ecu.recordings import PRESETS, read_recording
 
-    if spec.preset != "generic":
+    if spec.preset not in PRESETS:
         raise DataError(
-            f"{spec.path}: the model task reads 'generic' tables; preset {spec.preset!r} "
-            "needs the replay task"
+            f"{spec.path}: the model task reads measured tables (presets {', '.join(PRESETS)}); "
+            f"preset {spec.preset!r} needs the replay task"
         )
     vehicle = cached_vehicle(spec.vehicle)
-    table = read_generic(spec.path)
+    table = read_recording(spec.path, spec.preset, vehicle)
     trace = trace_from_table(table)
     initial = State.uniform(initial_temp_K(table))
     result = simulate(Model(vehicle.thermal), trace, vehicle.dt_s, initial)
