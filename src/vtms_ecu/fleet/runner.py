@@ -64,7 +64,7 @@ def fleet_client(
             protocol="tcp://",  # also in-process: the same sockets as a real cluster
             host="127.0.0.1",
             scheduler_port=0,
-            dashboard_address=None,
+            dashboard_address="127.0.0.1:0",  # its HTTP routes on a free local port
             memory_limit=memory_limit,
         ) as cluster,
         Client(cluster) as client,
