@@ -9,6 +9,7 @@ import json
 # Suite name -> "module:function"; the function takes quick: bool and returns a Report.
 BENCHMARKS: dict[str, str] = {
     "model": "vtms_ecu.model_bench:run",
+    "fleet": "vtms_ecu.fleet.bench:run",
 }
 
 

@@ -17,6 +17,7 @@ SUBCOMMANDS: dict[str, str] = {
     "simulate": "simulate",
     "bench": "bench",
     "import": "import_",
+    "fleet": "fleet",
     # further subcommands: one line each, "name": "module under vtms_ecu.cli"
 }
 
