@@ -16,7 +16,9 @@ from vtms_ecu.errors import VtmsError
 SUBCOMMANDS: dict[str, str] = {
     "simulate": "simulate",
     "bench": "bench",
+    "state": "state",
     "import": "import_",
+    "calibrate": "calibrate",
     "fleet": "fleet",
     # further subcommands: one line each, "name": "module under vtms_ecu.cli"
 }
