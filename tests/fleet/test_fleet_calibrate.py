@@ -7,32 +7,12 @@ from pathlib import Path
 
 import pytest
 
-from vtms_ecu.fleet.calibrate import calibrate_fleet, fitted_vehicle_text, split, write_results
-from vtms_ecu.fleet.fitting import Candidate
+from vtms_ecu.fleet.calibrate import calibrate_fleet, split, write_results
 from vtms_ecu.fleet.generate import write_fleet
 from vtms_ecu.fleet.spec import expand_inputs
 from vtms_ecu.vehicle import load_vehicle
 
 PLANT_HEAT_SCALE = 1.2
-
-
-def test_fitted_vehicle_file_loads_with_the_values_and_effects(tmp_path: Path, vehicle) -> None:
-    candidate = Candidate((1.1, 0.9, 2.0, 1.5), (("sensor_lag", (12.0,)),))
-    path = tmp_path / "fitted.toml"
-    path.write_text(fitted_vehicle_text(None, candidate))
-    fitted = load_vehicle(path)
-    assert fitted.thermal.heat_input.scale == pytest.approx(vehicle.thermal.heat_input.scale * 1.1)
-    assert fitted.thermal.radiator.ua_air_ref_W_per_K == pytest.approx(
-        vehicle.thermal.radiator.ua_air_ref_W_per_K * 0.9
-    )
-    assert fitted.thermal.ambient_W_per_K == pytest.approx(
-        [g * 2.0 for g in vehicle.thermal.ambient_W_per_K]
-    )
-    assert fitted.thermal.thermostat.heating_temps_K == pytest.approx(
-        [t + 1.5 for t in vehicle.thermal.thermostat.heating_temps_K]
-    )
-    assert [e.name for e in fitted.thermal.effects] == ["sensor_lag"]
-    assert fitted.driveline == vehicle.driveline
 
 
 @pytest.mark.slow
@@ -47,14 +27,14 @@ def test_fleet_fit_recovers_the_plant_and_adds_no_effect_for_noise(
     result = calibrate_fleet(
         client, cal, val, dt_s=2.0, rounds=1, effects=("cabin_heater",), max_nfev=5
     )
-    fitted = result.final.candidate.as_dict()
+    fitted = result.final.candidate.values
     # Short warm-ups pin the heat input down to a few per cent; the other parameters act
     # mostly after the thermostat opens and may take a little of the difference.
     assert fitted["heat_input_scale"] == pytest.approx(PLANT_HEAT_SCALE, abs=0.05)
     errors = result.errors.set_index("recording")
     assert (errors["rmse_K_after"] < 0.5 * errors["rmse_K_before"]).all()
     assert [e["accepted"] for e in result.effects_tested] == [False]
-    report = write_results(result, tmp_path / "cal", None)
+    report = write_results(result, tmp_path / "cal")
     stored = json.loads((tmp_path / "cal" / "report.json").read_text())
     assert stored["datasets"] == {
         "calibration": ["trip_0000", "trip_0001"],
@@ -66,4 +46,7 @@ def test_fleet_fit_recovers_the_plant_and_adds_no_effect_for_noise(
     assert after < 0.5 * before
     assert {s["signal"] for s in stored["suspects"]} >= {"vehicle_speed_kmh", "bmep_bar"}
     refit = load_vehicle(stored["vehicle_file"])
-    assert refit.thermal.heat_input.scale == pytest.approx(fitted["heat_input_scale"])
+    assert refit.thermal.heat_input.scale == pytest.approx(
+        vehicle.thermal.heat_input.scale * fitted["heat_input_scale"]
+    )
+    assert refit.thermal.effects == ()

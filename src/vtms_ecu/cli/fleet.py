@@ -25,7 +25,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     _inputs(c)
     c.add_argument("--validate", nargs="+", default=[], help="validation recordings or globs")
     c.add_argument("--out", required=True, type=Path, help="folder for report.json, the fit")
-    c.add_argument("--dt", type=float, help="model step of the fit [s] (default: the vehicle's)")
+    c.add_argument("--dt", type=float, default=2.0, help="model step of the fit [s] (default 2)")
     c.add_argument("--rounds", type=int, default=2, help="rounds of the effect search")
     c.add_argument("--effects", help="comma-separated candidate effects (default: the library)")
     c.add_argument("--max-nfev", type=int, default=12, help="residual evaluations per fit")
@@ -142,7 +142,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
             )
         except ValueError as exc:
             raise ConfigError(str(exc)) from exc
-    report = write_results(result, args.out, calibration[0].vehicle)
+    report = write_results(result, args.out)
     assert result.errors is not None
     print(result.errors.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     for rid, reason in result.failed.items():

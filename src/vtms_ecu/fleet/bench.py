@@ -3,8 +3,10 @@
 50 generated one-hour recordings (quick: 6 of 10 minutes) go through the model task on a
 LocalCluster of 1, 2 and os.cpu_count() worker processes (one thread each). Figures: wall time,
 throughput in recording-hours per wall-clock second, and the efficiency against one worker
-(throughput / (workers x throughput of one worker)). Cluster start-up is not timed; every run
-writes a fresh results folder. The machine is shared: the load average is reported with them.
+(throughput / (workers x throughput of one worker)), the workers' busy fraction (task time /
+workers x wall) and their CPU share (process CPU time / workers x wall). Cluster start-up is not
+timed; every run writes a fresh results folder. The machine is shared: the load average is
+reported with them.
 """
 
 from __future__ import annotations
@@ -63,6 +65,10 @@ def run(quick: bool) -> Report:
                 summary = run_job(client, specs, Path(tmp) / f"out-{n}", rerun=True)
                 wall = time.perf_counter() - t0
             failed = int((summary["status"] != "ok").sum())
+            # How busy the workers were, and how much of a core they got while busy: on a
+            # shared machine the second is what limits the scaling, not the scheduler.
+            report.figures[f"busy_fraction_{n}_workers"] = summary["wall_s"].sum() / (n * wall)
+            report.figures[f"cpu_share_{n}_workers"] = summary["cpu_s"].sum() / (n * wall)
             throughput[n] = hours / wall
             report.figures[f"wall_s_{n}_workers"] = wall
             report.figures[f"rec_hours_per_s_{n}_workers"] = throughput[n]

@@ -1,40 +1,42 @@
 """Fleet calibration: fit one vehicle to many recordings, trace the pooled residual, add effects.
 
-1. The base parameters (fitting.BASE_PARAMETERS) are fitted to the stacked residuals of the
-   calibration recordings.
-2. The pooled residual of all calibration recordings is correlated with every signal and model
-   state (a ranked list of suspects): an effect common to the fleet shows even where each trip
-   alone is too noisy.
+1. The parameters (fitting.FLEET_PARAMETERS, defined with their bounds in
+   `vtms_ecu.calibration.parameters`) are fitted to the stacked residuals of the calibration
+   recordings.
+2. The pooled residual of all calibration recordings goes through the residual analysis of
+   `vtms_ecu.calibration.residuals` (correlation of the residual and of the missing heat flow it
+   implies with every signal and model state): an effect common to the fleet shows even where
+   each trip alone is too noisy.
 3. Each effect of the library is added in turn, re-fitted and scored on the validation
    recordings; the best is kept if it lowers the validation RMSE by MIN_GAIN_FRACTION and
    MIN_GAIN_K and the calibration BIC. Repeat for at most `rounds`.
 4. Per-recording errors before (the vehicle file as given) and after (the fit), the fitted
-   vehicle file, report.json in DIR.
+   vehicle file (written by `vtms_ecu.calibration.vehicle_file`), report.json in DIR.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from vtms_ecu.calibration import fit as cf
+from vtms_ecu.calibration import parameters as cp
+from vtms_ecu.calibration.residuals import analyse
+from vtms_ecu.calibration.vehicle_file import read_mapping, solid_cp, write_vehicle
 from vtms_ecu.fleet import fitting
-from vtms_ecu.fleet.fitting import BASE_PARAMETERS, Candidate, FitResult, FleetProblem
+from vtms_ecu.fleet.fitting import CHANNEL, FitResult, FleetProblem
 from vtms_ecu.fleet.spec import RecordingSpec
-from vtms_ecu.fleet.tasks import cached_vehicle
+from vtms_ecu.fleet.tasks import WARM_DEGC, ZERO_DEGC_K
 from vtms_ecu.model.effects import EFFECTS
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - Python 3.10
-    import tomli as tomllib
+from vtms_ecu.vehicle import load_vehicle, reference_vehicle_path
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -42,7 +44,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-CHANNEL = "coolant_engine_out_degC"
 # An effect must earn its place: 10 % and 0.05 K less validation RMSE (about the sensor's
 # noise and quantisation), and a lower BIC on the calibration data.
 MIN_GAIN_FRACTION = 0.10
@@ -53,10 +54,11 @@ Progress = Callable[[str], None]
 
 @dataclass
 class FleetCalibration:
+    vehicle_path: Path
     calibration: list[str]
     validation: list[str]
     failed: dict[str, str]
-    baseline: Candidate
+    baseline: cf.Candidate
     final: FitResult
     suspects: list[dict[str, object]]
     effects_tested: list[dict[str, object]] = field(default_factory=list)
@@ -75,7 +77,7 @@ def calibrate_fleet(
     client: Client,
     calibration: list[RecordingSpec],
     validation: list[RecordingSpec],
-    dt_s: float | None = None,
+    dt_s: float = 2.0,
     rounds: int = 2,
     effects: tuple[str, ...] | None = None,
     max_nfev: int = 12,
@@ -86,8 +88,16 @@ def calibrate_fleet(
     vehicles = {s.vehicle for s in (*calibration, *validation)}
     if len(vehicles) != 1:
         raise ValueError("fleet calibration fits one vehicle file: the recordings name several")
-    vehicle = cached_vehicle(vehicles.pop())
-    dt = dt_s or vehicle.dt_s
+    vehicle_path = Path(vehicles.pop() or reference_vehicle_path())
+    vehicle = load_vehicle(vehicle_path)
+    if vehicle.effects:
+        raise ValueError(f"{vehicle_path}: already carries effects; start from the base file")
+    setup = cf.Setup(
+        base=dataclasses.replace(vehicle.thermal, effects=()),
+        solid_cp=solid_cp(read_mapping(vehicle_path)),
+        dt_s=dt_s,
+        channels=(CHANNEL,),
+    )
     loaded = {
         s.id: client.submit(fitting.load_fit_data, s, pure=False)
         for s in (*calibration, *validation)
@@ -102,23 +112,26 @@ def calibrate_fleet(
     val_ids = [s.id for s in validation if s.id not in failed]
     if not cal_ids:
         raise ValueError("no usable calibration recording")
-    cal = FleetProblem(client, [loaded[i] for i in cal_ids], vehicle.thermal, dt)
-    val = FleetProblem(client, [loaded[i] for i in val_ids], vehicle.thermal, dt)
-    start = Candidate(tuple(p.start for p in BASE_PARAMETERS))
+    cal = FleetProblem(client, [loaded[i] for i in cal_ids], setup)
+    val = FleetProblem(client, [loaded[i] for i in val_ids], setup)
+    start = fitting.start_candidate()
 
-    say(f"fit of {len(BASE_PARAMETERS)} base parameters on {len(cal_ids)} recordings")
+    def val_rmse(c: cf.Candidate, fallback: float) -> float:
+        return val.rmse_K(c) if val_ids else fallback
+
+    say(f"fit of {len(fitting.FLEET_PARAMETERS)} parameters on {len(cal_ids)} recordings")
     current = fitting.fit(cal, start, max_nfev=2 * max_nfev)
-    current_val = _rmse(val, current.candidate) if val_ids else current.rmse_K
-    pooled = cal.signals(current.candidate)
-    found_suspects = fitting.suspects(pooled)
-    say(f"base fit: calibration RMSE {current.rmse_K:.3f} K, validation {current_val:.3f} K")
+    current_val = val_rmse(current.candidate, current.rmse_K)
+    capacity = cp.apply(setup.base, current.candidate.values, setup.solid_cp).capacity_J_per_K
+    found, _ = analyse(cal.predictions(current.candidate), CHANNEL, capacity)
+    say(f"fit: calibration RMSE {current.rmse_K:.3f} K, validation {current_val:.3f} K")
     tested: list[dict[str, object]] = []
     added: tuple[str, ...] = ()
     for rnd in range(1, rounds + 1):
         # The same fit without a new effect, from where the last one stopped: an effect is
-        # judged against what more iterations alone would give, never against an unfinished fit.
+        # judged against what more iterations alone give, never against an unfinished fit.
         again = fitting.fit(cal, current.candidate, added, max_nfev=max_nfev)
-        again_val = _rmse(val, again.candidate) if val_ids else again.rmse_K
+        again_val = val_rmse(again.candidate, again.rmse_K)
         if again_val < current_val:
             current, current_val = again, again_val
         scores = []
@@ -126,7 +139,7 @@ def calibrate_fleet(
             if name in added:
                 continue
             trial = fitting.fit(cal, current.candidate, (*added, name), max_nfev=max_nfev)
-            trial_val = _rmse(val, trial.candidate) if val_ids else trial.rmse_K
+            trial_val = val_rmse(trial.candidate, trial.rmse_K)
             gain = current_val - trial_val
             ok = (
                 gain >= MIN_GAIN_K
@@ -155,53 +168,46 @@ def calibrate_fleet(
         current, current_val = best_fit, best_val
         say(f"round {rnd}: added {best_name}")
     result = FleetCalibration(
+        vehicle_path=vehicle_path,
         calibration=cal_ids,
         validation=val_ids,
         failed=failed,
         baseline=start,
         final=current,
-        suspects=found_suspects,
+        suspects=[s.as_dict() for s in found],
         effects_tested=tested,
-        evaluations=cal.evaluations + val.evaluations,
     )
-    result.errors = error_table(
-        client, loaded, cal_ids, val_ids, vehicle.thermal, dt, start, current.candidate
-    )
+    everything = FleetProblem(client, [loaded[i] for i in (*cal_ids, *val_ids)], setup)
+    result.errors = error_table(everything, cal_ids, val_ids, start, current.candidate)
+    result.evaluations = cal.evaluations + val.evaluations + everything.evaluations
     return result
 
 
-def _rmse(problem: FleetProblem, candidate: Candidate) -> float:
-    res = np.concatenate(problem.residuals([candidate])[0])
-    return float(np.sqrt(np.mean(res**2)))
-
-
 def error_table(
-    client: Client,
-    loaded: dict[str, Any],
+    problem: FleetProblem,
     cal_ids: list[str],
     val_ids: list[str],
-    thermal: Any,
-    dt_s: float,
-    before: Candidate,
-    after: Candidate,
+    before: cf.Candidate,
+    after: cf.Candidate,
 ) -> pd.DataFrame:
-    """Per recording: RMSE, MAE and max error before and after the calibration."""
+    """Per recording: RMSE, MAE, max error and warm-up time before and after the calibration."""
     import pandas as pd
 
-    ids = [*cal_ids, *val_ids]
-    problem = FleetProblem(client, [loaded[i] for i in ids], thermal, dt_s)
-    res_before, res_after = problem.residuals([before, after])
-    rows = []
-    for i, rid in enumerate(ids):
-        row: dict[str, object] = {
-            "recording": rid,
-            "role": "calibration" if rid in cal_ids else "validation",
-        }
-        for tag, res in (("before", res_before[i]), ("after", res_after[i])):
-            row[f"rmse_K_{tag}"] = float(np.sqrt(np.mean(res**2)))
-            row[f"mae_K_{tag}"] = float(np.mean(np.abs(res)))
-            row[f"max_abs_K_{tag}"] = float(np.max(np.abs(res)))
-        rows.append(row)
+    rows: list[dict[str, object]] = []
+    for rid in (*cal_ids, *val_ids):
+        rows.append({"recording": rid, "role": "calibration" if rid in cal_ids else "validation"})
+    for tag, cand in (("before", before), ("after", after)):
+        for row, pred in zip(rows, problem.predictions(cand), strict=True):
+            m = cf.metrics([pred], [CHANNEL]).get(CHANNEL, {})
+            row[f"rmse_K_{tag}"] = m.get("rmse_K", math.nan)
+            row[f"mae_K_{tag}"] = m.get("mae_K", math.nan)
+            row[f"max_abs_K_{tag}"] = m.get("max_abs_K", math.nan)
+            t = pred.recording.trace.time_s
+            level = WARM_DEGC + ZERO_DEGC_K
+            row[f"warmup_model_s_{tag}"] = cf.time_to_K(t, pred.model_K[CHANNEL], level)
+            if tag == "before":
+                measured = np.nan_to_num(pred.recording.measured_K[CHANNEL], nan=-1.0)
+                row["warmup_measured_s"] = cf.time_to_K(t, measured, level)
     return pd.DataFrame(rows)
 
 
@@ -219,26 +225,32 @@ def metrics(errors: pd.DataFrame, tag: str) -> dict[str, dict[str, dict[str, flo
     return out
 
 
-def write_results(
-    result: FleetCalibration, out: Path, vehicle_path: str | None
-) -> dict[str, object]:
+def write_results(result: FleetCalibration, out: Path) -> dict[str, object]:
     """report.json, errors.csv and the fitted vehicle file in `out`."""
     out.mkdir(parents=True, exist_ok=True)
     assert result.errors is not None
     result.errors.to_csv(out / "errors.csv", index=False, float_format="%.4f")
-    vehicle_file = out / "vehicle_fitted.toml"
-    vehicle_file.write_text(fitted_vehicle_text(vehicle_path, result.final.candidate))
     final = result.final
+    vehicle_file = out / f"{result.vehicle_path.stem}_fleet.toml"
+    write_vehicle(
+        vehicle_file,
+        read_mapping(result.vehicle_path),
+        final.candidate.values,
+        final.candidate.effects,
+        f"Calibrated from {result.vehicle_path.name} by vtms-ecu fleet calibrate on "
+        f"{len(result.calibration)} recordings.\nSee report.json beside it.",
+    )
+    load_vehicle(vehicle_file)  # what simulate and the daemon will read: fail here, not there
     report: dict[str, object] = {
         "channels": [CHANNEL],
         "datasets": {"calibration": result.calibration, "validation": result.validation},
         "failed": result.failed,
         "baseline": {
-            "parameters": result.baseline.as_dict(),
+            "parameters": fitting.as_dict(result.baseline),
             "metrics": metrics(result.errors, "before"),
         },
         "final": {
-            "parameters": final.candidate.as_dict(),
+            "parameters": fitting.as_dict(final.candidate),
             "std": final.std,
             "correlation": final.correlation,
             "metrics": metrics(result.errors, "after"),
@@ -247,12 +259,12 @@ def write_results(
         "effects_tested": result.effects_tested,
         "effects_added": [
             {
-                "name": name,
-                "depends_on": list(EFFECTS[name].depends_on),
-                "acts_on": EFFECTS[name].acts_on,
-                "parameters": EFFECTS[name](values).as_dict(),
+                "name": e.name,
+                "depends_on": list(e.depends_on),
+                "acts_on": e.acts_on,
+                "parameters": e.as_dict(),
             }
-            for name, values in final.candidate.effects
+            for e in final.candidate.effects
         ],
         "vehicle_file": str(vehicle_file),
         "simulations": result.evaluations,
@@ -265,59 +277,3 @@ def _json(value: object) -> object:
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return str(value)
-
-
-def fitted_vehicle_text(vehicle_path: str | None, candidate: Candidate) -> str:
-    """The vehicle file with the fitted values written in and the added effects appended."""
-    from vtms_ecu.vehicle import reference_vehicle_path
-
-    src = Path(vehicle_path) if vehicle_path else reference_vehicle_path()
-    data = tomllib.loads(src.read_text(encoding="utf-8"))
-    heat, ua, amb, offset = candidate.base
-    h = data.setdefault("heat_input", {})
-    h["scale"] = float(h.get("scale", 1.0)) * heat
-    for key in ("ua_air_ref_W_per_K", "ua_coolant_ref_W_per_K"):
-        data["radiator"][key] = float(data["radiator"][key]) * ua
-    losses = data["ambient_losses_W_per_K"]
-    for key, value in losses.items():
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            losses[key] = float(value) * amb
-    for key in ("heating_temps_degC", "cooling_temps_degC"):
-        data["thermostat"][key] = [float(v) + offset for v in data["thermostat"][key]]
-    effects = list(data.get("effects", []))
-    effects += [{"name": n, **EFFECTS[n](v).as_dict()} for n, v in candidate.effects]
-    if effects:
-        data["effects"] = effects
-    header = f"# Fitted by `vtms-ecu fleet calibrate` from {src.name}: {candidate.as_dict()}\n"
-    return header + dump_toml(data)
-
-
-def dump_toml(data: dict[str, Any], prefix: str = "") -> str:
-    """A small TOML writer for vehicle files: tables, arrays of tables, scalars and arrays."""
-    lines, tables = [], []
-    for key, value in data.items():
-        if isinstance(value, dict):
-            tables.append((key, value, False))
-        elif isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
-            tables.append((key, value, True))
-        else:
-            lines.append(f"{key} = {_toml_value(value)}")
-    text = "\n".join(lines) + ("\n" if lines else "")
-    for key, value, is_array in tables:
-        name = f"{prefix}{key}"
-        for item in value if is_array else [value]:
-            text += f"\n[[{name}]]\n" if is_array else f"\n[{name}]\n"
-            text += dump_toml(item, prefix=f"{name}.")
-    return text
-
-
-def _toml_value(value: object) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value)
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    raise TypeError(f"cannot write {type(value).__name__} to TOML")

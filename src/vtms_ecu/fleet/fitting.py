@@ -1,16 +1,15 @@
 """One vehicle fitted to many recordings: the residuals of all recordings stacked in one problem.
 
-The per-recording pieces are plain functions (`load_fit_data`, `recording_residual`,
-`recording_signals`) that run as Dask tasks; `FleetProblem` submits one task per recording and
-parameter set and stacks what comes back. A finite-difference Jacobian is one batch of
-(parameters + 1) x recordings independent simulations, which is where a cluster pays.
+The model variants, the per-recording prediction, the parameters with their bounds, the residual
+analysis and the vehicle-file writer are those of `vtms_ecu.calibration`; this module only
+distributes them. The per-recording pieces (`load_fit_data`, `recording_residual`,
+`recording_prediction`) are plain functions that run as Dask tasks; `FleetProblem` submits one
+task per recording and parameter set and stacks what comes back. A finite-difference Jacobian is
+one batch of (parameters + 1) x recordings independent simulations: where a cluster pays.
 
-Parameters (in the fit, each scaled by its typical size):
-    heat_input_scale     multiplier on the wall heat of the heat-input map
-    radiator_ua_scale    multiplier on both radiator conductances (air and coolant side)
-    ambient_loss_scale   multiplier on the natural-convection losses to the under-hood air
-    thermostat_offset_K  shift of the thermostat's opening curves (heating and cooling)
-plus the parameters of the effects (model/effects.py) under test, named `<effect>.<param>`.
+The fleet fit adjusts FLEET_PARAMETERS jointly over all recordings (one stage: many trips
+together constrain warm-up and hot behaviour at once) plus the parameters of the effects under
+test; the single-recording `vtms-ecu calibrate` runs the thesis's stages one after the other.
 """
 
 from __future__ import annotations
@@ -22,189 +21,75 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from vtms_ecu.calibration import fit as cf
+from vtms_ecu.calibration import parameters as cp
+from vtms_ecu.calibration.data import Recording
 from vtms_ecu.errors import DataError
 from vtms_ecu.fleet.spec import RecordingSpec
-from vtms_ecu.fleet.tasks import ZERO_DEGC_K, cached_vehicle, initial_temp_K, trace_from_table
-from vtms_ecu.model.effects import EFFECTS, Effect, with_effects
-from vtms_ecu.model.params import ENGINE_OUTLET, OIL, ThermalParams
+from vtms_ecu.fleet.tasks import cached_vehicle
+from vtms_ecu.model.effects import EFFECTS, Effect
 
 if TYPE_CHECKING:
-    import pandas as pd
     from distributed import Client
 
-    from vtms_ecu.model.simulate import Trace
-
-
-@dataclass(frozen=True)
-class Parameter:
-    name: str
-    lo: float
-    hi: float
-    start: float
-    scale: float  # typical size: the optimiser's unit
-    doc: str
-
-
-BASE_PARAMETERS = (
-    Parameter("heat_input_scale", 0.5, 2.0, 1.0, 0.1, "multiplier on the wall heat"),
-    Parameter("radiator_ua_scale", 0.3, 3.0, 1.0, 0.2, "multiplier on the radiator UA"),
-    Parameter("ambient_loss_scale", 0.2, 5.0, 1.0, 0.5, "multiplier on losses to ambient"),
-    Parameter("thermostat_offset_K", -8.0, 8.0, 0.0, 1.0, "thermostat curves shifted by"),
+CHANNEL = "coolant_engine_out_degC"
+FLEET_PARAMETERS = (
+    "heat_input_scale",
+    "htc_coolant",
+    "radiator_ua",
+    "ambient_loss",
+    "thermostat_offset_K",
 )
+DIVERGED_K = 1e3  # residual of a parameter set whose run is not finite: large, never chosen
 
 
-@dataclass(frozen=True)
-class Candidate:
-    """Values of the base parameters plus the effects (name, values) in the model."""
+def load_fit_data(spec: RecordingSpec) -> Recording:
+    """A task: read one recording (on the worker, from shared storage) for the fit."""
+    from vtms_ecu.calibration.data import read_recording
 
-    base: tuple[float, ...]
-    effects: tuple[tuple[str, tuple[float, ...]], ...] = ()
-
-    def effect_records(self) -> list[Effect]:
-        return [EFFECTS[name](values) for name, values in self.effects]
-
-    def as_dict(self) -> dict[str, float]:
-        out = {p.name: v for p, v in zip(BASE_PARAMETERS, self.base, strict=True)}
-        for name, values in self.effects:
-            for p, v in zip(EFFECTS[name].parameters, values, strict=True):
-                out[f"{name}.{p.name}"] = v
-        return out
+    preset = None if spec.preset == "can" else spec.preset
+    rec = read_recording(spec.path, preset, cached_vehicle(spec.vehicle))
+    measured = rec.measured_K.get(CHANNEL)
+    if measured is None or np.isfinite(measured).sum() < 10:
+        raise DataError(f"{spec.path}: fewer than 10 measured coolant engine-out samples")
+    return dataclasses.replace(rec, name=spec.id)
 
 
-def apply(thermal: ThermalParams, candidate: Candidate) -> tuple[ThermalParams, list[Effect]]:
-    """The thermal parameters of a candidate; also its effects that filter the measurement."""
-    heat, ua, amb, offset = candidate.base
-    r = thermal.radiator
-    t = thermal.thermostat
-    p = dataclasses.replace(
-        thermal,
-        heat_input=dataclasses.replace(thermal.heat_input, scale=thermal.heat_input.scale * heat),
-        radiator=dataclasses.replace(
-            r,
-            ua_air_ref_W_per_K=r.ua_air_ref_W_per_K * ua,
-            ua_coolant_ref_W_per_K=r.ua_coolant_ref_W_per_K * ua,
-        ),
-        ambient_W_per_K=tuple(g * amb for g in thermal.ambient_W_per_K),
-        thermostat=dataclasses.replace(
-            t,
-            heating_temps_K=tuple(x + offset for x in t.heating_temps_K),
-            cooling_temps_K=tuple(x + offset for x in t.cooling_temps_K),
-        ),
-        effects=(),
-    )
-    effects = [*thermal.effects, *candidate.effect_records()]
-    return with_effects(p, effects), [e for e in effects if e.filters_measurement]
+def _grid(setup: cf.Setup, rec: Recording) -> tuple[np.ndarray, np.ndarray]:
+    t = rec.trace.time_s
+    grid = np.arange(t[0], t[-1] + 1e-9, setup.spacing_s)
+    measured = np.interp(grid, t, rec.measured_K[CHANNEL])
+    return grid, measured
 
 
-@dataclass(frozen=True)
-class FitData:
-    """One recording ready to fit: its trace and the measured coolant at the engine outlet."""
-
-    id: str
-    trace: Trace
-    time_s: np.ndarray  # samples with a measured value
-    measured_K: np.ndarray
-    initial_K: float
-    table: pd.DataFrame
+def recording_residual(setup: cf.Setup, cand: cf.Candidate, rec: Recording) -> np.ndarray:
+    """A task: model minus measured coolant engine-out [K] on the fit grid of one recording."""
+    pred = cf.predict(setup, cand, rec)
+    grid, measured = _grid(setup, rec)
+    ok = np.isfinite(measured)
+    res = (np.interp(grid, rec.trace.time_s, pred.model_K[CHANNEL]) - measured)[ok]
+    return np.where(np.isfinite(res), res, DIVERGED_K)
 
 
-def load_fit_data(spec: RecordingSpec) -> FitData:
-    """A task: read one recording (on the worker, from shared storage)."""
-    from vtms_ecu.recordings import read_recording
-
-    table = read_recording(spec.path, spec.preset, cached_vehicle(spec.vehicle))
-    if "coolant_engine_out_degC" not in table:
-        raise DataError(f"{spec.path}: no measured coolant temperature to fit against")
-    m = table["coolant_engine_out_degC"].to_numpy(dtype=np.float64)
-    ok = np.isfinite(m)
-    if ok.sum() < 10:
-        raise DataError(f"{spec.path}: fewer than 10 measured coolant samples")
-    return FitData(
-        id=spec.id,
-        trace=trace_from_table(table),
-        time_s=table["time_s"].to_numpy(dtype=np.float64)[ok],
-        measured_K=m[ok] + ZERO_DEGC_K,
-        initial_K=initial_temp_K(table),
-        table=table,
-    )
-
-
-def _simulate(data: FitData, thermal: ThermalParams, candidate: Candidate, dt_s: float):  # type: ignore[no-untyped-def]
-    from vtms_ecu.model.network import Model, State
-    from vtms_ecu.model.simulate import simulate
-
-    params, filters = apply(thermal, candidate)
-    result = simulate(Model(params), data.trace, dt_s, State.uniform(data.initial_K))
-    outlet = np.interp(data.time_s, result.time_s, result.temps_K[:, ENGINE_OUTLET])
-    for e in filters:
-        outlet = e.measure(data.time_s, outlet, e.values)
-    return result, outlet
-
-
-def recording_residual(
-    data: FitData, thermal: ThermalParams, candidate: Candidate, dt_s: float
-) -> np.ndarray:
-    """A task: model minus measured coolant engine-out [K] at the measured samples."""
-    _, outlet = _simulate(data, thermal, candidate, dt_s)
-    res = outlet - data.measured_K
-    if not np.all(np.isfinite(res)):
-        return np.full(res.shape, 1e3)  # a diverged parameter set: large, finite, never chosen
-    return res
-
-
-def recording_signals(
-    data: FitData, thermal: ThermalParams, candidate: Candidate, dt_s: float
-) -> pd.DataFrame:
-    """A task: the residual beside every signal and model state it might depend on."""
-    import pandas as pd
-
-    result, outlet = _simulate(data, thermal, candidate, dt_s)
-    t = data.time_s
-    table = data.table.set_index("time_s")
-    frame = pd.DataFrame({"time_s": t, "residual_K": outlet - data.measured_K})
-    for column in ("vehicle_speed_kmh", "engine_speed_rpm", "bmep_bar", "ambient_temp_degC"):
-        frame[column] = np.interp(t, table.index.to_numpy(), table[column].to_numpy())
-    frame["coolant_engine_out_degC"] = data.measured_K - ZERO_DEGC_K
-    frame["oil_temp_model_degC"] = np.interp(t, result.time_s, result.temps_K[:, OIL]) - 273.15
-    frame["thermostat_opening"] = np.interp(t, result.time_s, result.opening)
-    running = np.interp(t, table.index.to_numpy(), table["engine_running"].to_numpy())
-    frame["engine_off"] = (running < 0.5).astype(float)
-    frame["time_since_start_s"] = t - t[0]
-    frame.insert(0, "recording", data.id)
-    return frame
-
-
-def suspects(pooled: pd.DataFrame) -> list[dict[str, object]]:
-    """Signals ranked by |correlation| with the pooled residual (the fleet's common error)."""
-    out = []
-    r = pooled["residual_K"].to_numpy()
-    for column in pooled.columns:
-        if column in ("recording", "time_s", "residual_K"):
-            continue
-        x = pooled[column].to_numpy(dtype=np.float64)
-        if np.std(x) == 0 or np.std(r) == 0:
-            continue
-        out.append({"signal": column, "correlation": float(np.corrcoef(r, x)[0, 1])})
-    return sorted(out, key=lambda s: -abs(float(s["correlation"])))  # type: ignore[arg-type]
+def recording_prediction(setup: cf.Setup, cand: cf.Candidate, rec: Recording) -> cf.Prediction:
+    """A task: the full prediction (for the residual analysis and the metrics)."""
+    return cf.predict(setup, cand, rec)
 
 
 class FleetProblem:
     """The stacked residual of many recordings, each simulation a task on the cluster."""
 
-    def __init__(self, client: Client, data: list[Any], thermal: ThermalParams, dt_s: float):
+    def __init__(self, client: Client, data: list[Any], setup: cf.Setup):
         self.client = client
-        self.data = data  # futures of FitData, held on the workers
-        self.thermal = client.scatter(thermal, broadcast=True)
-        self.dt_s = dt_s
+        self.data = data  # futures of Recording, held on the workers
+        self.setup = client.scatter(setup, broadcast=True)
         self.evaluations = 0
 
-    def residuals(self, candidates: list[Candidate]) -> list[list[np.ndarray]]:
+    def residuals(self, candidates: list[cf.Candidate]) -> list[list[np.ndarray]]:
         """Per candidate, per recording: all (candidate, recording) pairs in one batch."""
         futures = [
             [
-                self.client.submit(
-                    recording_residual, d, self.thermal, c, self.dt_s, pure=False, priority=1
-                )
+                self.client.submit(recording_residual, self.setup, c, d, pure=False)
                 for d in self.data
             ]
             for c in candidates
@@ -212,19 +97,22 @@ class FleetProblem:
         self.evaluations += len(candidates) * len(self.data)
         return self.client.gather(futures)  # type: ignore[no-any-return]
 
-    def signals(self, candidate: Candidate) -> pd.DataFrame:
-        import pandas as pd
-
+    def predictions(self, cand: cf.Candidate) -> list[cf.Prediction]:
         futures = [
-            self.client.submit(recording_signals, d, self.thermal, candidate, self.dt_s)
+            self.client.submit(recording_prediction, self.setup, cand, d, pure=False)
             for d in self.data
         ]
-        return pd.concat(self.client.gather(futures), ignore_index=True)
+        self.evaluations += len(self.data)
+        return self.client.gather(futures)  # type: ignore[no-any-return]
+
+    def rmse_K(self, cand: cf.Candidate) -> float:
+        res = np.concatenate(self.residuals([cand])[0])
+        return float(np.sqrt(np.mean(res**2)))
 
 
 @dataclass(frozen=True)
 class FitResult:
-    candidate: Candidate
+    candidate: cf.Candidate
     cost: float  # 0.5 * sum of squared residuals [K^2]
     samples: int
     std: dict[str, float | None]
@@ -241,36 +129,53 @@ class FitResult:
         return self.samples * math.log(2 * self.cost / self.samples) + k * math.log(self.samples)
 
 
+def start_candidate() -> cf.Candidate:
+    return cf.Candidate(cp.defaults())
+
+
 def fit(
     problem: FleetProblem,
-    start: Candidate,
+    start: cf.Candidate,
     effect_names: tuple[str, ...] = (),
     max_nfev: int = 12,
 ) -> FitResult:
-    """Bounded least squares on the stacked residuals (scipy's trf), Jacobian on the cluster."""
+    """Bounded least squares on the stacked residuals (scipy's trf), Jacobian on the cluster.
+
+    The effects of `start` stay at their values unless named in `effect_names`; effects named
+    there start from their library start values or from `start`'s.
+    """
     from scipy.optimize import least_squares
 
-    params = list(BASE_PARAMETERS)
-    values = list(start.base)
-    start_effects = dict(start.effects)
+    names = list(FLEET_PARAMETERS)
+    lo = [cp.BY_NAME[n].lo for n in names]
+    hi = [cp.BY_NAME[n].hi for n in names]
+    x0 = [float(start.values[n]) for n in names]
+    scale = [max(0.1, (cp.BY_NAME[n].hi - cp.BY_NAME[n].lo) / 20.0) for n in names]
+    given = {e.name: e for e in start.effects}
+    fixed = [e for e in start.effects if e.name not in effect_names]
     for name in effect_names:
         cls = EFFECTS[name]
-        for i, p in enumerate(cls.parameters):
-            params.append(Parameter(f"{name}.{p.name}", p.lo, p.hi, p.start, p.scale, p.doc))
-            values.append(start_effects[name][i] if name in start_effects else p.start)
-    scale = np.array([p.scale for p in params])
-    lo = np.array([p.lo for p in params]) / scale
-    hi = np.array([p.hi for p in params]) / scale
-    n_base = len(BASE_PARAMETERS)
+        values = given[name].values if name in given else cls.start().values
+        for p, v in zip(cls.parameters, values, strict=True):
+            names.append(f"{name}.{p.name}")
+            lo.append(p.lo)
+            hi.append(p.hi)
+            x0.append(v)
+            scale.append(p.scale)
+    s = np.array(scale)
+    lo_z, hi_z = np.array(lo) / s, np.array(hi) / s
+    n_base = len(FLEET_PARAMETERS)
 
-    def candidate(z: np.ndarray) -> Candidate:
-        x = np.clip(z, lo, hi) * scale
-        effects, i = [], n_base
+    def candidate(z: np.ndarray) -> cf.Candidate:
+        x = np.clip(z, lo_z, hi_z) * s
+        values = {**start.values, **dict(zip(names[:n_base], x[:n_base].tolist(), strict=True))}
+        effects: list[Effect] = list(fixed)
+        i = n_base
         for name in effect_names:
             n = len(EFFECTS[name].parameters)
-            effects.append((name, tuple(float(v) for v in x[i : i + n])))
+            effects.append(EFFECTS[name](tuple(float(v) for v in x[i : i + n])))
             i += n
-        return Candidate(tuple(float(v) for v in x[:n_base]), tuple(effects))
+        return cf.Candidate(values, tuple(effects))
 
     last: dict[bytes, np.ndarray] = {}
 
@@ -283,26 +188,26 @@ def fit(
 
     def jac(z: np.ndarray) -> np.ndarray:
         f0 = fun(z)
-        steps = np.where(z + 1e-3 <= hi, 1e-3, -1e-3)  # forward, backward at an upper bound
+        steps = np.where(z + 1e-2 <= hi_z, 1e-2, -1e-2)  # forward, backward at an upper bound
         shifted = [z + np.eye(len(z))[j] * steps[j] for j in range(len(z))]
-        columns = problem.residuals([candidate(s) for s in shifted])
+        columns = problem.residuals([candidate(x) for x in shifted])
         return np.column_stack(
             [(np.concatenate(c) - f0) / h for c, h in zip(columns, steps, strict=True)]
         )
 
-    z0 = np.clip(np.array(values) / scale, lo, hi)
+    z0 = np.clip(np.array(x0) / s, lo_z, hi_z)
     before = problem.evaluations
     sol = least_squares(
-        fun, z0, jac=jac, bounds=(lo, hi), method="trf", max_nfev=max_nfev, x_scale=1.0
+        fun, z0, jac=jac, bounds=(lo_z, hi_z), method="trf", max_nfev=max_nfev, x_scale=1.0
     )
     best = candidate(sol.x)
     residual = fun(sol.x)
-    std, corr = _uncertainty(sol.jac, residual, scale)
+    std, corr = _uncertainty(sol.jac, residual, s)
     return FitResult(
         candidate=best,
         cost=float(0.5 * residual @ residual),
         samples=len(residual),
-        std={p.name: s for p, s in zip(params, std, strict=True)},
+        std=dict(zip(names, std, strict=True)),
         correlation=corr,
         evaluations=problem.evaluations - before,
     )
@@ -313,8 +218,7 @@ def _uncertainty(
 ) -> tuple[list[float | None], list[list[float]]]:
     """Standard deviations and correlations from the Jacobian (Gauss-Newton covariance)."""
     n, k = jac.shape
-    dof = max(n - k, 1)
-    s2 = float(residual @ residual) / dof
+    s2 = float(residual @ residual) / max(n - k, 1)
     try:
         cov = np.linalg.inv(jac.T @ jac) * s2
     except np.linalg.LinAlgError:
@@ -323,3 +227,11 @@ def _uncertainty(
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(sd, sd)
     return [float(v) for v in sd * scale], [[float(c) for c in row] for row in corr]
+
+
+def as_dict(cand: cf.Candidate) -> dict[str, float]:
+    """The fitted values by name, effects' parameters as `<effect>.<parameter>`."""
+    out = {n: float(cand.values[n]) for n in FLEET_PARAMETERS}
+    for e in cand.effects:
+        out.update({f"{e.name}.{k}": v for k, v in e.as_dict().items()})
+    return out

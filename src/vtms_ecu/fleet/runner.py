@@ -85,7 +85,7 @@ def file_digest(path: str | None) -> str:
 
 def run_recording(spec: RecordingSpec, out: str, task: str, fingerprint: str) -> dict[str, object]:
     """Process one recording and store its partition; never raises for a bad recording."""
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     row: dict[str, object] = _identity(spec)
     try:
         ticks, summary = resolve_task(task)(spec)
@@ -94,6 +94,7 @@ def run_recording(spec: RecordingSpec, out: str, task: str, fingerprint: str) ->
         ticks = ticks.copy()
         ticks["vehicle"] = vehicle_id
         row["wall_s"] = time.perf_counter() - started
+        row["cpu_s"] = time.process_time() - cpu  # the worker's process: one thread each
         row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
         store.write_partition(out, spec.id, ticks, fingerprint, row)
     except Exception as exc:  # every failure of one recording stays with that recording
