@@ -11,6 +11,8 @@ BENCHMARKS: dict[str, str] = {
     "model": "vtms_ecu.model_bench:run",
     "calibration": "vtms_ecu.calibration.bench:run",
     "fleet": "vtms_ecu.fleet.bench:run",
+    "replay": "vtms_ecu.replay.bench:run",
+    "recordings": "vtms_ecu.replay.bench_recordings:run",
 }
 
 
@@ -35,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"benchmark {report.suite}")
         for key, value in report.figures.items():
             print(
-                f"  {key:34s} {value:.4g}" if isinstance(value, float) else f"  {key:34s} {value}"
+                f"  {key:38s} {value:.4g}" if isinstance(value, float) else f"  {key:38s} {value}"
             )
         for c in report.checks:
             print(

@@ -16,10 +16,14 @@ from vtms_ecu.errors import VtmsError
 SUBCOMMANDS: dict[str, str] = {
     "simulate": "simulate",
     "bench": "bench",
+    "run": "run",
+    "vehicle": "vehicle",
+    "demo": "demo",
     "state": "state",
     "import": "import_",
     "calibrate": "calibrate",
     "fleet": "fleet",
+    "replay": "replay",
     # further subcommands: one line each, "name": "module under vtms_ecu.cli"
 }
 
