@@ -11,7 +11,6 @@ reported with them.
 
 from __future__ import annotations
 
-import logging
 import os
 import tempfile
 import time
@@ -28,7 +27,9 @@ QUICK_RECORDINGS, QUICK_DURATION_S = 6, 600.0
 
 
 def run(quick: bool) -> Report:
-    logging.getLogger("distributed").setLevel(logging.WARNING)  # start-up and shut-down chatter
+    from vtms_ecu.cli.fleet import quiet_dask
+
+    quiet_dask()
     count, duration = (QUICK_RECORDINGS, QUICK_DURATION_S) if quick else (RECORDINGS, DURATION_S)
     report = Report("fleet")
     cores = os.cpu_count() or 1

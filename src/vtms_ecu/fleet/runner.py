@@ -100,7 +100,10 @@ def run_recording(spec: RecordingSpec, out: str, task: str, fingerprint: str) ->
     except Exception as exc:  # every failure of one recording stays with that recording
         log.warning("recording %s failed: %s: %s", spec.id, type(exc).__name__, exc)
         store.remove_partition(out, spec.id)
-        row.update(status="failed", reason=f"{type(exc).__name__}: {exc}")
+        reason = f"{type(exc).__name__}: {exc}"
+        if os.path.basename(spec.path) not in reason:
+            reason += f" ({spec.path})"  # the reason alone names the recording
+        row.update(status="failed", reason=reason)
         row["wall_s"] = time.perf_counter() - started
         row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
     return row

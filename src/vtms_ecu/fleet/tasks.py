@@ -10,6 +10,10 @@ Tasks by name (`TASKS`); a job may also name any importable `module:function` of
     model   the thermal model driven by the recording's measured inputs (a table read by an
             import preset of `vtms_ecu.recordings`: generic, carobd, kit-seat-leon), compared
             with the measured coolant temperature where present
+    replay  the service itself (`vtms_ecu.replay` on the ServiceCore the daemon runs): a CAN
+            log (preset `can`, any python-can format), or a table turned into the DBC's input
+            frames with E2E first; the results of `vtms-ecu replay`, with qualifiers,
+            ServiceMode and FaultFlags
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ OUTPUTS = ("StagnantCoolantTemp", "ValveBridgeTemp", MODEL, "OilTempModel")
 
 TASKS: dict[str, str] = {
     "model": "vtms_ecu.fleet.tasks:model_task",
+    "replay": "vtms_ecu.fleet.tasks:replay_task",
 }
 
 
@@ -80,6 +85,40 @@ def model_task(spec: RecordingSpec) -> tuple[pd.DataFrame, dict[str, object]]:
     result = simulate(Model(vehicle.thermal), trace, vehicle.dt_s, initial)
     ticks = ticks_frame(table, result)
     return ticks, summarize_ticks(ticks)
+
+
+@lru_cache(maxsize=1)
+def cached_database():  # type: ignore[no-untyped-def]
+    from vtms_ecu.canio.dbc import load_database
+
+    return load_database()
+
+
+def replay_task(spec: RecordingSpec) -> tuple[pd.DataFrame, dict[str, object]]:
+    """One recording through the service core, exactly as `vtms-ecu replay` runs it."""
+    from vtms_ecu.recordings import PRESETS, read_recording, table_frames
+    from vtms_ecu.replay import replay, replay_frames
+    from vtms_ecu.service.core import ServiceCore
+
+    vehicle = cached_vehicle(spec.vehicle)
+    db = cached_database()
+    core = ServiceCore(db, vehicle)
+    if spec.preset == "can":
+        result = replay([spec.path], core)
+    elif spec.preset in PRESETS:
+        result = replay_frames(
+            table_frames(read_recording(spec.path, spec.preset, vehicle), db), core
+        )
+    else:
+        raise DataError(f"{spec.path}: unknown preset {spec.preset!r} (can, {', '.join(PRESETS)})")
+    if not len(result.table):
+        raise DataError(f"{spec.path}: no publish tick (no input frame of the DBC in the log)")
+    summary = summarize_ticks(result.table)
+    summary["frames_used"] = result.counters.get("rx.used", 0)
+    summary["frames_rejected"] = result.counters.get("rx.rejected", 0)
+    summary["read_skipped"] = sum(result.read.skipped.values())
+    summary["read_problems"] = " | ".join(result.read.problems[:3])
+    return result.table, summary
 
 
 def trace_from_table(table: pd.DataFrame):  # type: ignore[no-untyped-def]
