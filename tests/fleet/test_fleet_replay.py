@@ -31,7 +31,7 @@ def test_fleet_results_equal_single_recording_results_bit_for_bit(
     tmp_path: Path, recordings: list[Path], client
 ) -> None:
     specs = expand_inputs([str(p) for p in _fleet(tmp_path, recordings)])
-    summary = run_job(client, specs, tmp_path / "out")
+    summary = run_job(client, specs, tmp_path / "out", task="model")
     assert (summary["status"] == "ok").all(), summary["reason"].tolist()
     ticks = store.read_ticks(tmp_path / "out")
     assert sorted(ticks["recording"].unique()) == sorted(s.id for s in specs)
@@ -51,7 +51,7 @@ def test_a_corrupt_recording_fails_alone_with_its_reason(
     tmp_path: Path, recordings: list[Path], client
 ) -> None:
     specs = expand_inputs([str(p) for p in _fleet(tmp_path, recordings[:2], corrupt=True)])
-    summary = run_job(client, specs, tmp_path / "out").set_index("recording")
+    summary = run_job(client, specs, tmp_path / "out", task="model").set_index("recording")
     assert summary.loc["cut", "status"] == "failed"
     assert "DataError" in summary.loc["cut", "reason"]
     assert "cut.csv" in summary.loc["cut", "reason"]
@@ -67,13 +67,13 @@ def test_a_rerun_skips_complete_recordings_and_redoes_the_rest(
     paths = _fleet(tmp_path, recordings[:3])
     specs = expand_inputs([str(p) for p in paths])
     out = tmp_path / "out"
-    run_job(client, specs, out)
+    run_job(client, specs, out, task="model")
     parts = {s.id: store.partition_dir(out, s.id) / store.PART for s in specs}
     stamps = {k: p.stat().st_mtime_ns for k, p in parts.items()}
     # One partition lost its marker (a crash between data and marker); one input changed.
     (store.partition_dir(out, specs[0].id) / store.MARKER).unlink()
     os.utime(paths[1], ns=(1, 1))
-    again = run_job(client, specs, out).set_index("recording")
+    again = run_job(client, specs, out, task="model").set_index("recording")
     assert again["reused"].to_dict() == {specs[0].id: False, specs[1].id: False, specs[2].id: True}
     assert parts[specs[2].id].stat().st_mtime_ns == stamps[specs[2].id]
     assert (again["status"] == "ok").all()

@@ -66,7 +66,8 @@ def test_fleet_command_replays_reruns_and_reports(
     out = tmp_path / "out"
     # --scheduler: the command joins a running cluster (here the tests' one, on 127.0.0.1).
     address = client.scheduler.address
-    argv = ["fleet", "replay", *map(str, recordings[:2]), "--out", str(out), "--scheduler", address]
+    argv = ["fleet", "replay", *map(str, recordings[:2]), "--out", str(out), "--task", "model"]
+    argv += ["--scheduler", address]
     assert main(argv) == 0
     assert "2 of 2 recordings ok (0 already complete)" in capsys.readouterr().out
     assert main(argv) == 0

@@ -16,7 +16,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     r = fleet.add_parser("replay", help="one task per recording; a Parquet dataset + summary")
     _inputs(r)
     r.add_argument("--out", required=True, type=Path, help="results folder (shared storage)")
-    r.add_argument("--task", default="model", help="per-recording task: model or module:function")
+    r.add_argument(
+        "--task",
+        default="replay",
+        help="per-recording task: replay (the service, as `vtms-ecu replay`; default), "
+        "model (the model alone on the measured inputs, faster) or module:function",
+    )
     r.add_argument("--rerun", action="store_true", help="redo recordings already complete")
     _cluster(r)
     r.set_defaults(run=run_replay)
@@ -65,10 +70,9 @@ def _specs(args: argparse.Namespace, inputs: list[str] | None = None):  # type: 
 
 
 def _client(args: argparse.Namespace):  # type: ignore[no-untyped-def]
-    import logging
 
     if args.log_level != "debug":  # Dask's start-up and shut-down chatter
-        logging.getLogger("distributed").setLevel(logging.WARNING)
+        quiet_dask()
     try:
         from vtms_ecu.fleet.runner import fleet_client
     except ImportError as exc:  # pragma: no cover - without the extra
@@ -79,6 +83,17 @@ def _client(args: argparse.Namespace):  # type: ignore[no-untyped-def]
         return fleet_client(args.scheduler, args.workers)
     except OSError as exc:
         raise ConfigError(f"--scheduler {args.scheduler}: {exc}") from exc
+
+
+def quiet_dask() -> None:
+    """Dask sets levels on its own loggers (distributed.nanny, ...): quieten each of them."""
+    import logging
+
+    import distributed  # noqa: F401  (its logging configuration is applied on import)
+
+    names = [n for n in logging.root.manager.loggerDict if n.split(".")[0] == "distributed"]
+    for name in ("distributed", *names):
+        logging.getLogger(name).setLevel(logging.WARNING)
 
 
 def run_replay(args: argparse.Namespace) -> int:

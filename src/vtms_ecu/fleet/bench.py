@@ -63,7 +63,7 @@ def run(quick: bool) -> Report:
             with fleet_client(n_workers=n) as client:
                 client.wait_for_workers(n)
                 t0 = time.perf_counter()
-                summary = run_job(client, specs, Path(tmp) / f"out-{n}", rerun=True)
+                summary = run_job(client, specs, Path(tmp) / f"out-{n}", "model", rerun=True)
                 wall = time.perf_counter() - t0
             failed = int((summary["status"] != "ok").sum())
             # How busy the workers were, and how much of a core they got while busy: on a

@@ -113,7 +113,7 @@ def run_job(
     client: Client,
     specs: list[RecordingSpec],
     out: str | Path,
-    task: str = "model",
+    task: str = "replay",
     rerun: bool = False,
     progress: Progress | None = None,
 ) -> pd.DataFrame:
