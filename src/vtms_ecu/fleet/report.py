@@ -77,6 +77,19 @@ def write_report(
     else:
         lines.append("No fault flag was raised in any processed recording.")
     lines.append("")
+    modes = Counter(
+        m
+        for text in ok.get("modes", pd.Series(dtype=str)).fillna("")
+        for m in str(text).split(";")
+        if m
+    )
+    if modes:
+        lines += [
+            "Service modes seen: "
+            + ", ".join(f"{m} in {n}" for m, n in modes.most_common())
+            + " recordings.",
+            "",
+        ]
     if len(failed):
         lines += ["Recordings that could not be processed:", ""]
         lines += [f"- `{r['recording']}`: {r.get('reason', '')}" for _, r in failed.iterrows()]
