@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 
@@ -69,8 +70,8 @@ def _specs(args: argparse.Namespace, inputs: list[str] | None = None):  # type: 
     return specs
 
 
+@contextlib.contextmanager
 def _client(args: argparse.Namespace):  # type: ignore[no-untyped-def]
-
     if args.log_level != "debug":  # Dask's start-up and shut-down chatter
         quiet_dask()
     try:
@@ -79,10 +80,19 @@ def _client(args: argparse.Namespace):  # type: ignore[no-untyped-def]
         raise ConfigError("fleet needs Dask: pip install 'vtms-ecu[fleet]'") from exc
     if args.workers is not None and args.workers < 1:
         raise ConfigError(f"--workers: {args.workers} is not a positive number")
+    cm = fleet_client(args.scheduler, args.workers)
     try:
-        return fleet_client(args.scheduler, args.workers)
-    except OSError as exc:
-        raise ConfigError(f"--scheduler {args.scheduler}: {exc}") from exc
+        client = cm.__enter__()
+    except (OSError, TimeoutError) as exc:
+        where = f"--scheduler {args.scheduler}" if args.scheduler else "LocalCluster"
+        raise ConfigError(f"{where}: cannot connect ({exc})") from exc
+    try:
+        yield client
+    except BaseException:
+        if not cm.__exit__(*sys.exc_info()):
+            raise
+    else:
+        cm.__exit__(None, None, None)
 
 
 def quiet_dask() -> None:

@@ -52,7 +52,7 @@ def fleet_client(
     from distributed import Client, LocalCluster
 
     if scheduler:
-        with Client(scheduler, timeout="30s") as client:
+        with Client(scheduler, timeout="10s") as client:
             yield client
         return
     with (
