@@ -140,6 +140,13 @@ def _calibration_lines(report: dict, errors: pd.DataFrame) -> list[str]:  # type
             lines.append(f"- **{e['name']}** on {e['acts_on']} ({params})")
     else:
         lines.append("No effect was significant on the validation recordings.")
+    tested = report.get("effects_tested", [])
+    if tested:
+        lines += [
+            "",
+            "Effects tested (round: validation RMSE gain): "
+            + ", ".join(f"{t['name']} ({t['round']}: {t['score']:+.3f} K)" for t in tested),
+        ]
     lines += [
         "",
         "Fitted parameters: "
