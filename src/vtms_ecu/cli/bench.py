@@ -15,6 +15,7 @@ BENCHMARKS: dict[str, str] = {
     "replay": "vtms_ecu.replay.bench:run",
     "recordings": "vtms_ecu.replay.bench_recordings:run",
     "calibration": "vtms_ecu.calibration.bench:run",
+    "fleet": "vtms_ecu.fleet.bench:run",
 }
 
 

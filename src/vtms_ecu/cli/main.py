@@ -25,6 +25,7 @@ SUBCOMMANDS: dict[str, str] = {
     "calibrate": "calibrate",
     "config": "config",
     "doctor": "doctor",
+    "fleet": "fleet",
     # further subcommands: one line each, "name": "module under vtms_ecu.cli"
 }
 
