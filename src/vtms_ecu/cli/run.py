@@ -105,6 +105,7 @@ def run(args: argparse.Namespace) -> int:
     attach(daemon, config)  # warm start and periodic saves when state_file is configured
     if config.metrics:  # imported only when on: otherwise no prometheus_client, no socket
         from vtms_ecu.service.metrics import attach_metrics
+
         attach_metrics(daemon, config.metrics_port)
     until = None
     if args.duration is not None:
