@@ -100,3 +100,18 @@ def test_a_user_adds_a_vehicle_by_writing_a_file(tmp_path) -> None:
     assert sum(v.thermal.capacity_J_per_K) == pytest.approx(
         sum(ref.thermal.capacity_J_per_K) + 8.0 * 500.0
     )
+
+
+@pytest.mark.parametrize(
+    "path", sorted(reference_vehicle_path().parent.glob("*.toml")), ids=lambda p: p.stem
+)
+def test_every_packaged_vehicle_file_loads_and_runs(path) -> None:
+    from vtms_ecu.model.network import Inputs, Model, State
+
+    vehicle = load_vehicle(path)
+    model = Model(vehicle.thermal)
+    state = State.uniform(293.15)
+    for _ in range(600):  # a minute at part load: the file's maps and laws are usable
+        state, _ = model.step(state, Inputs(210.0, 8.0e5, 15.0, 293.15, True), vehicle.dt_s)
+    temps = state.temps_K
+    assert all(293.15 <= t < 600.0 for t in temps), temps
