@@ -18,9 +18,9 @@ def test_sigkill_never_leaves_a_bad_or_stale_file(tmp_path):
     figures = judge(kills, SAVE_PERIOD_S)
     assert figures["kills"] == 20
     assert [k for k in kills if k.status != "ok"] == []
-    # Saves are made on the 100 ms ticks and written in the background: at a kill the file on
-    # disk is at most one period old, plus the write in flight (bounded by WRITE_BUDGET_S),
-    # as long as the machine lets the loop keep its deadlines; a daemon that is not
+    # Saves are made on the 100 ms ticks, early enough that the background write ends before
+    # the file on disk is one period old: at a kill it is never older than that, as long as
+    # the machine lets the loop keep its deadlines; a daemon that is not
     # scheduled computes nothing new either (`stale_files` counts those too: a figure).
     assert figures["stale_files_punctual"] == 0, [(k.age_s, k.loop_late) for k in kills]
     # Most kills hit a daemon that was saving (the others hit its start): the check above

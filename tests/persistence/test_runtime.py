@@ -24,17 +24,19 @@ def _persistence(path, vehicle, model, **kw):
     return StatePersistence(path, model, vehicle_id=vehicle.id, vehicle_digest=vehicle.digest, **kw)
 
 
-def test_saves_once_per_period_on_absolute_deadlines(tmp_path, vehicle, model, hot_state):
+def test_the_file_is_replaced_before_it_is_one_period_old(tmp_path, vehicle, model, hot_state):
     p = _persistence(tmp_path / "s.json", vehicle, model, save_period_s=10.0, background=False)
     saved = [
         t_s
         for t_s in np.arange(0.0, 60.0, 0.1)
         if p.tick(round(t_s * NS), WALL0_NS + round(t_s * NS), hot_state, AMBIENT_K)
     ]
-    assert saved == pytest.approx([0.0, 10.0, 20.0, 30.0, 40.0, 50.0])
-    assert p.counters.saves == 6 and p.counters.failures == 0
+    # 100 ms ticks and a 50 ms write budget: each save is taken on the last tick whose write
+    # still ends within the period of the one before (9.9 s apart), never more often.
+    assert saved == pytest.approx([0.0, 9.9, 19.8, 29.7, 39.6, 49.5, 59.4])
+    assert p.counters.saves == 7 and p.counters.failures == 0
     doc = json.loads((tmp_path / "s.json").read_bytes())
-    assert doc["sequence"] == 6 and doc["saved_wall_time_ns"] == WALL0_NS + 50 * NS
+    assert doc["sequence"] == 7 and doc["saved_wall_time_ns"] == WALL0_NS + round(59.4 * NS)
 
 
 def test_background_writer_and_final_save_on_close(tmp_path, vehicle, model, hot_state):
@@ -45,7 +47,8 @@ def test_background_writer_and_final_save_on_close(tmp_path, vehicle, model, hot
     p.close(WALL0_NS + 6 * NS, hot_state, AMBIENT_K, {"k": 1})
     doc = json.loads(path.read_bytes())
     assert doc["saved_wall_time_ns"] == WALL0_NS + 6 * NS and doc["supervision"] == {"k": 1}
-    assert p.counters.saves + p.counters.replaced == 6  # 5 periodic, 1 final
+    # 6 periodic (0.9 s apart: a tick and the write budget before the period ends), 1 final
+    assert p.counters.saves + p.counters.replaced == 7
     assert p.counters.failures == 0
 
 

@@ -34,9 +34,6 @@ from vtms_ecu.benchmarking import Report
 
 _NS = 1_000_000_000
 TICK_S = 0.1  # the daemon's period with the reference vehicle
-# A kill during a write finds the previous file: one period plus the write in flight old.
-# Durable writes (fsync of file and directory) take 7-25 ms here; 50 ms bounds them.
-WRITE_BUDGET_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -178,7 +175,7 @@ def _lane(
 
 def judge(kills: list[Kill], save_period_s: float) -> dict[str, float]:
     """Figures of a kill series. `stale_files`: older than one save period + one tick;
-    `stale_files_punctual`: older than one period + the write in flight, in punctual runs.
+    `stale_files_punctual`: older than one save period, in punctual runs.
 
     `*_punctual` counts only the runs whose loop kept its deadlines: a daemon that the machine
     does not schedule for a while computes nothing in that while either, so its file is older
@@ -204,7 +201,7 @@ def judge(kills: list[Kill], save_period_s: float) -> dict[str, float]:
         "kills_in_punctual_runs": float(len(punctual)),
         "age_max_punctual_s": max(punctual) if punctual else float("nan"),
         "ages_over_one_period_punctual": float(sum(a > save_period_s for a in punctual)),
-        "stale_files_punctual": float(sum(a > save_period_s + WRITE_BUDGET_S for a in punctual)),
+        "stale_files_punctual": float(sum(a > save_period_s for a in punctual)),
     }
 
 

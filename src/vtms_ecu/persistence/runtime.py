@@ -3,9 +3,11 @@
 `StatePersistence` owns the state file of one service run. The real-time loop only encodes a
 snapshot (tens of microseconds) and hands the bytes to a writer thread, which does the slow,
 durable part (write, fsync, rename, fsync of the directory); the loop never waits for the disk.
-A newer snapshot replaces one the writer has not started yet: the file is at most one save
-period plus one write behind. `close()` (the clean stop) writes the last snapshot itself and
-waits for it.
+A newer snapshot replaces one the writer has not started yet. Each snapshot is taken early
+enough (one loop tick plus the recent write time before the period ends) that its write is
+complete before the file on disk is one save period old: the file is never older than the
+save period while the loop keeps its deadlines. `close()` (the clean stop) writes the last
+snapshot itself and waits for it.
 
 `StartGate` turns a `StartPlan` and its `Convergence` into what the service publishes while
 the start is not complete: ServiceMode INIT and qualifier 3 after a cold start, the
@@ -40,6 +42,8 @@ __all__ = ["DEFAULT_SAVE_PERIOD_S", "StartGate", "StatePersistence"]
 DEFAULT_SAVE_PERIOD_S = 10.0
 _log = logging.getLogger(__name__)
 _NS = 1_000_000_000
+# The least time a durable write is assumed to take (measured here: 7-25 ms).
+WRITE_BUDGET_FLOOR_NS = 50_000_000
 
 
 @dataclass
@@ -76,6 +80,8 @@ class StatePersistence:
         self.outcome: LoadOutcome | None = None
         self._sequence = 0
         self._next_save_ns: int | None = None
+        self._prev_tick_ns: int | None = None
+        self._write_budget_ns = WRITE_BUDGET_FLOOR_NS
         self._pending: bytes | None = None
         self._cv = threading.Condition()
         self._closing = False
@@ -114,7 +120,12 @@ class StatePersistence:
     # -- saving ----------------------------------------------------------------------------
 
     def due(self, t_mono_ns: int) -> bool:
-        return self._next_save_ns is None or t_mono_ns >= self._next_save_ns
+        """A save is due when waiting for the next tick would let its write end after the
+        previous snapshot is one period old."""
+        if self._next_save_ns is None:
+            return True
+        tick_ns = 0 if self._prev_tick_ns is None else max(0, t_mono_ns - self._prev_tick_ns)
+        return t_mono_ns + tick_ns + self._write_budget_ns >= self._next_save_ns
 
     def snapshot(
         self,
@@ -144,13 +155,13 @@ class StatePersistence:
         temp_ambient_K: float,
         supervision: Mapping[str, Any] | None = None,
     ) -> bool:
-        """Call every loop tick; saves when a period has passed. True if it queued a save."""
-        if not self.due(t_mono_ns):
+        """Call every loop tick; saves when one is due (`due`). True if it queued a save."""
+        due = self.due(t_mono_ns)
+        self._prev_tick_ns = t_mono_ns
+        if not due:
             return False
-        if self._next_save_ns is None:
-            self._next_save_ns = t_mono_ns
-        # Absolute deadlines; after a long stall the next save is one period from now.
-        self._next_save_ns = max(self._next_save_ns + self.period_ns, t_mono_ns)
+        # The period runs from this snapshot: the file must be replaced before it is that old.
+        self._next_save_ns = t_mono_ns + self.period_ns
         try:
             data = self.snapshot(state, temp_ambient_K, now_wall_ns, supervision)
         except (ValueError, TypeError) as exc:  # a non-finite state is never stored
@@ -212,6 +223,10 @@ class StatePersistence:
             self._failed(time.time_ns(), f"cannot write ({exc.strerror or exc})")
             return
         took = time.perf_counter() - t0
+        # The budget follows the slowest recent write and forgets a stall slowly.
+        self._write_budget_ns = max(
+            WRITE_BUDGET_FLOOR_NS, round(took * _NS), self._write_budget_ns * 9 // 10
+        )
         self.counters.saves += 1
         self.counters.last_write_s = took
         self.counters.max_write_s = max(self.counters.max_write_s, took)
