@@ -28,15 +28,15 @@ import can
 import numpy as np
 from cantools.database import Database
 
-from vtms_ecu.canio.codec import EncodeError, FrameEncoder, InputDecoder, make_encoder, si_inputs
-from vtms_ecu.canio.dbc import INPUT_MESSAGES, OUTPUT_MESSAGES, load_database
+from vtms_ecu.canio.codec import InputDecoder, si_inputs
+from vtms_ecu.canio.dbc import INPUT_MESSAGES, load_database
 from vtms_ecu.canio.faults import FaultFlag, Qualifier, ServiceMode
-from vtms_ecu.canio.units import ZERO_DEGC_K, K_to_degc
+from vtms_ecu.canio.units import K_to_degc
 from vtms_ecu.config import ServiceConfig
 from vtms_ecu.errors import ConfigError
 from vtms_ecu.model.network import Inputs, Model, State
 from vtms_ecu.model.observer import Observer, hot_state, reinitialise
-from vtms_ecu.model.params import ENGINE_OUTLET, HEAD_JACKET, N_NODES, OIL, VALVE_BRIDGE
+from vtms_ecu.model.params import ENGINE_OUTLET, N_NODES
 from vtms_ecu.supervision.model_monitor import ModelCheck
 from vtms_ecu.supervision.supervisor import (
     INPUT_SIGNALS,
@@ -48,6 +48,7 @@ from vtms_ecu.supervision.supervisor import (
 from vtms_ecu.vehicle import Vehicle, load_vehicle
 
 from .logfmt import RateLimiter
+from .outputs import OUTPUT_NODES, OutputFrames
 
 __all__ = [
     "OUTPUT_NODES",
@@ -60,18 +61,9 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 _NS = 1_000_000_000
-_MS_PER_NS = 1e-6
 
-#: Published virtual temperatures: SI name -> (model node, DBC signal).
-OUTPUT_NODES: dict[str, tuple[int, str]] = {
-    "temp_stagnant_coolant_K": (HEAD_JACKET, "StagnantCoolantTemp"),
-    "temp_valve_bridge_K": (VALVE_BRIDGE, "ValveBridgeTemp"),
-    "temp_coolant_engine_out_model_K": (ENGINE_OUTLET, "CoolantTempEngineOutModel"),
-    "temp_oil_K": (OIL, "OilTempModel"),
-}
 #: Bounds of every node of a sane model state [K]: far beyond any engine, short of nonsense.
 STATE_BOUNDS_K = (150.0, 2000.0)
-_LOOP_LAG_MAX_MS = 6553.5
 _INVALID = ModelCheck(math.nan, False, False, math.nan, math.nan)
 
 
@@ -130,14 +122,6 @@ class CoreStatus:
     input_age_ns: Mapping[str, int | None] = field(default_factory=dict)
 
 
-@dataclass
-class _Output:
-    encoder: FrameEncoder
-    cycle_ns: int
-    next_due_ns: int | None = None
-    counter_key: str = field(default="")
-
-
 class ServiceCore:
     """Frames in, frames out: the service without clock and bus.
 
@@ -166,31 +150,15 @@ class ServiceCore:
         self._decoder = InputDecoder(db)
         cycle_ns = {
             name: int(db.get_message_by_name(name).cycle_time) * 1_000_000
-            for name in (*INPUT_MESSAGES, *OUTPUT_MESSAGES)
+            for name in INPUT_MESSAGES
         }
         self._supervision_params = supervision or supervision_params_for(vehicle)
         self._supervisor = Supervisor(
-            cycle_times_ns={name: cycle_ns[name] for name in INPUT_MESSAGES},
+            cycle_times_ns=cycle_ns,
             limits=_si_limits(db),
             params=self._supervision_params,
         )
-        self._outputs = {
-            name: _Output(make_encoder(db, name), cycle_ns[name], counter_key=f"tx.{name}")
-            for name in OUTPUT_MESSAGES
-        }
-        for name, out in self._outputs.items():
-            if out.cycle_ns % self.period_ns:
-                raise ConfigError(
-                    f"dt_s: {self.dt_s:g} s does not divide the {out.cycle_ns / 1e6:g} ms "
-                    f"cycle time of {name}"
-                )
-        temps_message = db.get_message_by_name("VirtualTemps")
-        #: DBC range of each published temperature [degC]; a state beyond it is invalid.
-        self._ranges = {s.name: (float(s.minimum), float(s.maximum)) for s in temps_message.signals}
-        self._published_bounds_K = tuple(
-            (node, *(b + ZERO_DEGC_K for b in self._ranges[signal]))
-            for node, signal in OUTPUT_NODES.values()
-        )
+        self._outputs = OutputFrames(db, self.period_ns)
         self._count: dict[str, int] = {
             key: 0
             for key in (
@@ -207,7 +175,7 @@ class ServiceCore:
                 "model.start",
                 "model.reinit",
                 "tx.encode_error",
-                *(out.counter_key for out in self._outputs.values()),
+                *self._outputs.counter_keys,
             )
         }
         self._limiter = RateLimiter(_log)
@@ -309,8 +277,16 @@ class ServiceCore:
         if self._start_hook is not None:
             verdict = self._start_hook.adjust(verdict)
         self._verdict = verdict
-        self._temps_K = self._published_temps(verdict)
-        return self._due_frames(t_ns, verdict)
+        self._temps_K = self._outputs.published_temps(self._state, verdict)
+        return self._outputs.due(
+            t_ns,
+            verdict,
+            self._temps_K,
+            self._external_faults,
+            self._lag_ns,
+            self._count,
+            self._limiter,
+        )
 
     def _start_model(self, verdict: TickVerdict, t_ns: int) -> None:
         self._count["model.start"] += 1
@@ -344,7 +320,9 @@ class ServiceCore:
         temps = state.temps_K
         lo, hi = STATE_BOUNDS_K
         sane = bool(np.all(np.isfinite(temps))) and lo <= temps.min() and temps.max() <= hi
-        if not sane or not all(a <= temps[node] <= b for node, a, b in self._published_bounds_K):
+        if not sane or not all(
+            a <= temps[node] <= b for node, a, b in self._outputs.published_bounds_K
+        ):
             self._reinit(verdict, t_ns, "state not finite or out of bounds")
             return self._supervisor.on_model(t_ns, _INVALID)
         final = self._supervisor.on_model(
@@ -392,56 +370,6 @@ class ServiceCore:
             vehicle_speed_m_s=0.0,
         )
         return hot_state(self._model, temp_K, fallback)
-
-    def _published_temps(self, verdict: TickVerdict) -> dict[str, float]:
-        if self._state is None:
-            return {name: verdict.initial_temp_K for name in OUTPUT_NODES}
-        temps = self._state.temps_K
-        out = {name: float(temps[node]) for name, (node, _signal) in OUTPUT_NODES.items()}
-        out["temp_valve_bridge_K"] += verdict.valve_bridge_margin_K  # in FALLBACK: errs hot
-        return out
-
-    def _due_frames(self, t_ns: int, verdict: TickVerdict) -> list[can.Message]:
-        frames: list[can.Message] = []
-        for name, out in self._outputs.items():
-            if out.next_due_ns is not None and t_ns < out.next_due_ns:
-                continue
-            due = t_ns if out.next_due_ns is None else out.next_due_ns + out.cycle_ns
-            out.next_due_ns = due if due > t_ns else t_ns + out.cycle_ns
-            try:
-                payload = out.encoder.encode(self._values(name, verdict))
-            except EncodeError as exc:  # cannot happen with clamped values; never fatal
-                self._count["tx.encode_error"] += 1
-                self._limiter.log(
-                    logging.ERROR, ("encode", name), t_ns, "encode_error", message=name, error=exc
-                )
-                continue
-            self._count[out.counter_key] += 1
-            frames.append(
-                can.Message(
-                    timestamp=t_ns / _NS,
-                    arbitration_id=out.encoder.frame_id,
-                    is_extended_id=out.encoder.is_extended,
-                    data=payload,
-                )
-            )
-        return frames
-
-    def _values(self, name: str, verdict: TickVerdict) -> dict[str, float]:
-        if name == "VirtualTemps":
-            return {
-                signal: _clamp_degc(self._temps_K[si], self._ranges[signal])
-                for si, (_node, signal) in OUTPUT_NODES.items()
-            }
-        q = verdict.qualifiers
-        return {
-            "StagnantCoolantTempQual": int(q.stagnant_coolant),
-            "ValveBridgeTempQual": int(q.valve_bridge),
-            "CoolantTempEngineOutModelQual": int(q.coolant_engine_out_model),
-            "ServiceMode": int(verdict.mode),
-            "FaultFlags": int(verdict.faults | self._external_faults),
-            "LoopLag": min(round(self._lag_ns * _MS_PER_NS, 1), _LOOP_LAG_MAX_MS),
-        }
 
     # ------------------------------------------------------------------ hooks
     def set_start_hook(self, hook: StartHook | None) -> None:
@@ -579,7 +507,3 @@ def _si_limits(db: Database) -> dict[str, tuple[float, float]]:
 
 def _is_number(value: object) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool)
-
-
-def _clamp_degc(temp_K: float, bounds: tuple[float, float]) -> float:
-    return min(max(K_to_degc(temp_K), bounds[0]), bounds[1])
