@@ -5,10 +5,11 @@ demo, replay) hands it each received frame with its time (:meth:`ServiceCore.on_
 calls :meth:`ServiceCore.tick` at each scheduled tick time; ``tick`` returns the output frames
 due at that time. The same frames and times give the same outputs, bit for bit.
 
-Per frame: E2E check and decode (:class:`~vtms_ecu.canio.codec.InputDecoder`), SI conversion,
-then the supervisor's verdict. Per tick: the supervisor's verdict (faults, mode, qualifiers,
+Per frame: E2E check and decode, SI conversion, then the supervisor's verdict
+(:mod:`vtms_ecu.service.inputs`). Per tick: the supervisor's verdict (faults, mode, qualifiers,
 model inputs with substitutes), one model step over the time since the previous tick, and the
-outputs ``VirtualTemps``/``VirtualTempStatus`` when their DBC cycle time is due.
+outputs ``VirtualTemps``/``VirtualTempStatus`` when their DBC cycle time is due
+(:mod:`vtms_ecu.service.outputs`).
 
 Before the supervision leaves INIT the model does not run: the frames carry the cold-start
 temperature estimate with qualifier NotAvailable. A model state that is not finite or leaves
@@ -19,16 +20,13 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Iterable, Iterator, Mapping
-from dataclasses import dataclass, field
+from collections.abc import Iterable, Iterator
 from types import MappingProxyType
-from typing import Protocol
 
 import can
 import numpy as np
 from cantools.database import Database
 
-from vtms_ecu.canio.codec import InputDecoder, si_inputs
 from vtms_ecu.canio.dbc import INPUT_MESSAGES, load_database
 from vtms_ecu.canio.faults import FaultFlag, Qualifier, ServiceMode
 from vtms_ecu.canio.units import K_to_degc
@@ -39,7 +37,6 @@ from vtms_ecu.model.observer import Observer, hot_state, reinitialise
 from vtms_ecu.model.params import ENGINE_OUTLET, N_NODES
 from vtms_ecu.supervision.model_monitor import ModelCheck
 from vtms_ecu.supervision.supervisor import (
-    INPUT_SIGNALS,
     Qualifiers,
     SupervisionParams,
     Supervisor,
@@ -47,8 +44,10 @@ from vtms_ecu.supervision.supervisor import (
 )
 from vtms_ecu.vehicle import Vehicle, load_vehicle
 
+from .inputs import RECEIVE_COUNTERS, Receiver, si_limits
 from .logfmt import RateLimiter
 from .outputs import OUTPUT_NODES, OutputFrames
+from .status import CoreSnapshot, CoreStatus, StartHook
 
 __all__ = [
     "OUTPUT_NODES",
@@ -73,53 +72,6 @@ def supervision_params_for(vehicle: Vehicle) -> SupervisionParams:
         fallback_engine_speed_rad_s=vehicle.engine.rated_speed_rad_s,
         fallback_bmep_Pa=vehicle.engine.full_load_bmep_Pa,
     )
-
-
-class StartHook(Protocol):
-    """See :meth:`ServiceCore.set_start_hook`."""
-
-    def initial_state(self, verdict: TickVerdict, t_ns: int) -> State | None: ...
-
-    def after_step(self, before: State, after: State, inputs: Inputs, dt_s: float) -> None: ...
-
-    def adjust(self, verdict: TickVerdict) -> TickVerdict: ...
-
-
-@dataclass(frozen=True)
-class CoreSnapshot:
-    """What must survive a restart: the model state and the vehicle it belongs to.
-
-    ``model_state`` is None while the model has not started. ``supervision`` is reserved for
-    supervision state that must survive (None in this version).
-    """
-
-    t_ns: int
-    vehicle_id: str
-    vehicle_digest: str
-    model_state: State | None
-    supervision: Mapping[str, object] | None = None
-
-
-@dataclass(frozen=True)
-class CoreStatus:
-    """The core after its latest tick, for the terminal view, metrics and replay.
-
-    ``temps_K`` are the published virtual temperatures by SI name (:data:`OUTPUT_NODES`), as
-    published (the cold-start estimate during INIT). ``counters`` is a copy.
-    """
-
-    t_ns: int | None
-    mode: ServiceMode
-    faults: FaultFlag
-    qualifiers: Qualifiers
-    temps_K: Mapping[str, float]
-    loop_lag_ns: int
-    model_running: bool
-    inputs: Mapping[str, float | bool | None]
-    substituted: tuple[str, ...]
-    counters: Mapping[str, int]
-    #: Age of the last used frame of each input message at the latest tick [ns]; None: never.
-    input_age_ns: Mapping[str, int | None] = field(default_factory=dict)
 
 
 class ServiceCore:
@@ -147,7 +99,6 @@ class ServiceCore:
         self.dt_s = self.period_ns / _NS
         self._model = Model(vehicle.thermal)
         self._observer = Observer(self._model)  # state correction from the coolant sensor
-        self._decoder = InputDecoder(db)
         cycle_ns = {
             name: int(db.get_message_by_name(name).cycle_time) * 1_000_000
             for name in INPUT_MESSAGES
@@ -155,20 +106,14 @@ class ServiceCore:
         self._supervision_params = supervision or supervision_params_for(vehicle)
         self._supervisor = Supervisor(
             cycle_times_ns=cycle_ns,
-            limits=_si_limits(db),
+            limits=si_limits(db),
             params=self._supervision_params,
         )
         self._outputs = OutputFrames(db, self.period_ns)
         self._count: dict[str, int] = {
             key: 0
             for key in (
-                "rx.total",
-                "rx.used",
-                "rx.rejected",
-                "rx.not_input",
-                "rx.error_frame",
-                "rx.remote_frame",
-                *(f"rx.{m}.implausible" for m in INPUT_MESSAGES),
+                *RECEIVE_COUNTERS,
                 "tick.count",
                 "tick.deadline_missed",
                 "model.steps",
@@ -179,7 +124,8 @@ class ServiceCore:
             )
         }
         self._limiter = RateLimiter(_log)
-        self._last_used_ns: dict[str, int | None] = dict.fromkeys(INPUT_MESSAGES)
+        self._receiver = Receiver(db, self._supervisor, self._count, self._limiter)
+        self._decoder = self._receiver.decoder
         self._state: State | None = None
         self._restored: State | None = None
         self._last_tick_ns: int | None = None
@@ -206,51 +152,13 @@ class ServiceCore:
 
     def on_frame(self, msg: can.Message, t_ns: int) -> bool:
         """Account for one received frame at ``t_ns``; True if its values were used."""
-        if msg.is_error_frame:
-            self._count["rx.error_frame"] += 1
-            return False
-        if msg.is_remote_frame:
-            self._count["rx.remote_frame"] += 1
-            return False
-        return self.on_data(msg.arbitration_id, msg.data, t_ns, msg.is_extended_id)
+        return self._receiver.on_frame(msg, t_ns)
 
     def on_data(
         self, arbitration_id: int, data: bytes | bytearray, t_ns: int, is_extended: bool = False
     ) -> bool:
         """:meth:`on_frame` for a bare (ID, payload); never raises on any payload."""
-        count = self._count
-        count["rx.total"] += 1
-        decoded = self._decoder.decode(arbitration_id, data, t_ns, is_extended)
-        if decoded is None:
-            count["rx.not_input"] += 1
-            return False
-        name = decoded.message
-        if not decoded.status.usable:
-            count["rx.rejected"] += 1
-            self._supervisor.on_frame(name, t_ns, False, {})
-            self._limiter.log(
-                logging.WARNING,
-                (name, decoded.status),
-                t_ns,
-                "frame_rejected",
-                message=name,
-                status=decoded.status.value,
-            )
-            return False
-        verdict = self._supervisor.on_frame(name, t_ns, True, si_inputs(decoded.values))
-        count["rx.used"] += 1
-        self._last_used_ns[name] = t_ns
-        if verdict.rejected_signals:
-            count[f"rx.{name}.implausible"] += 1
-            self._limiter.log(
-                logging.WARNING,
-                (name, "implausible"),
-                t_ns,
-                "signal_implausible",
-                message=name,
-                signals=",".join(verdict.rejected_signals),
-            )
-        return True
+        return self._receiver.on_data(arbitration_id, data, t_ns, is_extended)
 
     # ------------------------------------------------------------------ ticks
     def tick(self, t_ns: int, lag_ns: int = 0, deadline_missed: bool = False) -> list[can.Message]:
@@ -461,7 +369,7 @@ class ServiceCore:
                     name: None
                     if used is None or self._last_tick_ns is None
                     else self._last_tick_ns - used
-                    for name, used in self._last_used_ns.items()
+                    for name, used in self._receiver.last_used_ns.items()
                 }
             ),
         )
@@ -488,22 +396,3 @@ def drive_frames(
         core.on_frame(msg, t_ns)
     if next_ns is not None:
         yield next_ns, core.tick(next_ns)
-
-
-def _si_limits(db: Database) -> dict[str, tuple[float, float]]:
-    """The DBC's physical range of each input signal, in SI units."""
-    limits: dict[str, tuple[float, float]] = {}
-    wanted = {name for names in INPUT_SIGNALS.values() for name in names}
-    for message_name in INPUT_MESSAGES:
-        for signal in db.get_message_by_name(message_name).signals:
-            lo = si_inputs({signal.name: signal.minimum})
-            hi = si_inputs({signal.name: signal.maximum})
-            for si_name, lo_value in lo.items():
-                hi_value = hi[si_name]
-                if si_name in wanted and _is_number(lo_value) and _is_number(hi_value):
-                    limits[si_name] = (float(lo_value), float(hi_value))
-    return limits
-
-
-def _is_number(value: object) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
