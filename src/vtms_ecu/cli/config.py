@@ -20,12 +20,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     actions = p.add_subparsers(dest="config_action", metavar="ACTION", required=True)
     show = actions.add_parser("show", help="print every option, its value and its source")
     add_config_file_option(show)
-    show.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="a command-line value for FIELD (repeatable); outranks file and environment",
+    add_set_option(
+        show, "a command-line value for FIELD (repeatable); outranks file and environment"
     )
     show.add_argument("--json", action="store_true", help="print JSON instead of a table")
     show.set_defaults(run=run)
@@ -38,6 +34,11 @@ def add_config_file_option(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="TOML configuration file (e.g. /etc/vtms-ecu/vtms-ecu.toml)",
     )
+
+
+def add_set_option(parser: argparse.ArgumentParser, help_text: str) -> None:
+    """``--set FIELD=VALUE`` (repeatable) into ``args.set``; see :func:`parse_overrides`."""
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help=help_text)
 
 
 def parse_overrides(items: list[str]) -> dict[str, object]:

@@ -34,7 +34,7 @@ from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
-from vtms_ecu.cli.config import add_config_file_option, parse_overrides
+from vtms_ecu.cli.config import add_config_file_option, add_set_option, parse_overrides
 from vtms_ecu.config import ServiceConfig, load_config
 from vtms_ecu.errors import VtmsError
 
@@ -85,13 +85,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_config_file_option(p)
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="a command-line value for FIELD (repeatable), as `config show --set`",
-    )
+    add_set_option(p, "a command-line value for FIELD (repeatable), as `config show --set`")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.set_defaults(run=run)
 
