@@ -29,6 +29,7 @@ from vtms_ecu.vehicle import Vehicle
 from .clock import FakeClock
 from .core import ServiceCore
 from .daemon import BusLink, BusSpec, Daemon, open_bus
+from .outputs import OUTPUT_NODES
 from .vehicle_sim import VehicleSim
 
 __all__ = ["DemoSummary", "DemoView", "run_demo"]
@@ -39,12 +40,8 @@ _RAD_S_TO_RPM = 30.0 / math.pi
 #: The wall clock is only consulted when the simulation is this far ahead of it [s].
 _PACE_SLACK_S = 0.005
 _SAMPLE_PERIOD_NS = _NS
-OUTPUT_TEMPS = (
-    "StagnantCoolantTemp",
-    "ValveBridgeTemp",
-    "CoolantTempEngineOutModel",
-    "OilTempModel",
-)
+#: The published temperatures by DBC signal name.
+OUTPUT_TEMPS = tuple(signal for _node, signal in OUTPUT_NODES.values())
 
 
 @dataclass(frozen=True)
