@@ -36,6 +36,7 @@ __all__ = [
     "contract_problems",
     "counter_signal_name",
     "crc_signal_name",
+    "cycle_time_ns",
     "default_dbc_path",
     "e2e_data_id",
     "load_database",
@@ -91,6 +92,11 @@ def crc_signal_name(message_name: str) -> str:
 
 def counter_signal_name(message_name: str) -> str:
     return f"{message_name}_Counter"
+
+
+def cycle_time_ns(db: Database, message_name: str) -> int:
+    """The ``GenMsgCycleTime`` of a message (whole milliseconds by the contract) [ns]."""
+    return int(db.get_message_by_name(message_name).cycle_time) * 1_000_000
 
 
 def default_dbc_path() -> Path:

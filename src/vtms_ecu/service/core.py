@@ -27,7 +27,7 @@ import can
 import numpy as np
 from cantools.database import Database
 
-from vtms_ecu.canio.dbc import INPUT_MESSAGES, load_database
+from vtms_ecu.canio.dbc import INPUT_MESSAGES, cycle_time_ns, load_database
 from vtms_ecu.canio.faults import FaultFlag, Qualifier, ServiceMode
 from vtms_ecu.canio.units import K_to_degc
 from vtms_ecu.config import ServiceConfig
@@ -99,10 +99,7 @@ class ServiceCore:
         self.dt_s = self.period_ns / _NS
         self._model = Model(vehicle.thermal)
         self._observer = Observer(self._model)  # state correction from the coolant sensor
-        cycle_ns = {
-            name: int(db.get_message_by_name(name).cycle_time) * 1_000_000
-            for name in INPUT_MESSAGES
-        }
+        cycle_ns = {name: cycle_time_ns(db, name) for name in INPUT_MESSAGES}
         self._supervision_params = supervision or supervision_params_for(vehicle)
         self._supervisor = Supervisor(
             cycle_times_ns=cycle_ns,

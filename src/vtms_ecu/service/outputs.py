@@ -16,7 +16,7 @@ import can
 from cantools.database import Database
 
 from vtms_ecu.canio.codec import EncodeError, FrameEncoder, make_encoder
-from vtms_ecu.canio.dbc import OUTPUT_MESSAGES
+from vtms_ecu.canio.dbc import OUTPUT_MESSAGES, cycle_time_ns
 from vtms_ecu.canio.faults import FaultFlag
 from vtms_ecu.canio.units import ZERO_DEGC_K, K_to_degc
 from vtms_ecu.errors import ConfigError
@@ -58,8 +58,9 @@ class OutputFrames:
     def __init__(self, db: Database, period_ns: int) -> None:
         self._outputs: dict[str, _Output] = {}
         for name in OUTPUT_MESSAGES:
-            cycle_ns = int(db.get_message_by_name(name).cycle_time) * 1_000_000
-            self._outputs[name] = _Output(make_encoder(db, name), cycle_ns, f"tx.{name}")
+            self._outputs[name] = _Output(
+                make_encoder(db, name), cycle_time_ns(db, name), f"tx.{name}"
+            )
         for name, out in self._outputs.items():
             if out.cycle_ns % period_ns:
                 raise ConfigError(

@@ -25,7 +25,7 @@ import can
 from cantools.database import Database
 
 from vtms_ecu.canio.codec import FrameEncoder, make_encoder
-from vtms_ecu.canio.dbc import COOLANT_PUMP_MECHANICAL, INPUT_MESSAGES
+from vtms_ecu.canio.dbc import COOLANT_PUMP_MECHANICAL, INPUT_MESSAGES, cycle_time_ns
 from vtms_ecu.canio.units import K_to_degc
 from vtms_ecu.cycles import load_cycle
 from vtms_ecu.model.driver import drive
@@ -84,9 +84,7 @@ class VehicleSim:
         )
         self._running = trace.engine_running.tolist()
         self._encoders: dict[str, FrameEncoder] = {n: make_encoder(db, n) for n in INPUT_MESSAGES}
-        self._cycle_ns = {
-            n: int(db.get_message_by_name(n).cycle_time) * 1_000_000 for n in INPUT_MESSAGES
-        }
+        self._cycle_ns = {n: cycle_time_ns(db, n) for n in INPUT_MESSAGES}
         self._next_ns = dict.fromkeys(INPUT_MESSAGES, 0)
         self._electric_pump = vehicle.thermal.pump.kind == "electric"
         self._plant = Model(vehicle.thermal)
