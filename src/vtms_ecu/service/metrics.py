@@ -48,6 +48,8 @@ from prometheus_client.registry import Collector
 from vtms_ecu.canio.faults import FaultFlag, ServiceMode
 from vtms_ecu.errors import ConfigError
 
+from .outputs import QUALIFIED_SIGNALS
+
 if TYPE_CHECKING:
     from vtms_ecu.service.daemon import Daemon
 
@@ -221,12 +223,6 @@ def start_metrics(port: int, snapshot: Callable[[], MetricsSnapshot]) -> Metrics
 
 # --- wiring into the daemon ----------------------------------------------------------------
 
-#: The published temperatures' qualifier fields -> the DBC signal they qualify.
-QUALIFIED_SIGNALS = {
-    "stagnant_coolant": "StagnantCoolantTemp",
-    "valve_bridge": "ValveBridgeTemp",
-    "coolant_engine_out_model": "CoolantTempEngineOutModel",
-}
 #: How often the loop refreshes the snapshot the scrapes read [ns].
 SNAPSHOT_PERIOD_NS = 1_000_000_000
 

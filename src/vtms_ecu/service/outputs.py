@@ -26,7 +26,7 @@ from vtms_ecu.supervision.supervisor import TickVerdict
 
 from .logfmt import RateLimiter
 
-__all__ = ["OUTPUT_NODES", "OutputFrames"]
+__all__ = ["OUTPUT_NODES", "QUALIFIED_SIGNALS", "OutputFrames"]
 
 _NS = 1_000_000_000
 _MS_PER_NS = 1e-6
@@ -38,6 +38,13 @@ OUTPUT_NODES: dict[str, tuple[int, str]] = {
     "temp_valve_bridge_K": (VALVE_BRIDGE, "ValveBridgeTemp"),
     "temp_coolant_engine_out_model_K": (ENGINE_OUTLET, "CoolantTempEngineOutModel"),
     "temp_oil_K": (OIL, "OilTempModel"),
+}
+#: The qualified temperatures: field of :class:`~vtms_ecu.supervision.supervisor.Qualifiers`
+#: -> DBC signal; its qualifier is published as signal ``<signal>Qual``.
+QUALIFIED_SIGNALS: dict[str, str] = {
+    "stagnant_coolant": "StagnantCoolantTemp",
+    "valve_bridge": "ValveBridgeTemp",
+    "coolant_engine_out_model": "CoolantTempEngineOutModel",
 }
 
 
@@ -144,9 +151,7 @@ class OutputFrames:
             }
         q = verdict.qualifiers
         return {
-            "StagnantCoolantTempQual": int(q.stagnant_coolant),
-            "ValveBridgeTempQual": int(q.valve_bridge),
-            "CoolantTempEngineOutModelQual": int(q.coolant_engine_out_model),
+            **{f"{signal}Qual": int(getattr(q, qf)) for qf, signal in QUALIFIED_SIGNALS.items()},
             "ServiceMode": int(verdict.mode),
             "FaultFlags": int(verdict.faults | faults),
             "LoopLag": min(round(lag_ns * _MS_PER_NS, 1), _LOOP_LAG_MAX_MS),
