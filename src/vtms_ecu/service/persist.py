@@ -22,7 +22,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from vtms_ecu.canio.faults import FaultFlag, ServiceMode
+from vtms_ecu.canio.faults import ServiceMode
 from vtms_ecu.model.network import Inputs, Model, State
 from vtms_ecu.persistence.runtime import DEFAULT_SAVE_PERIOD_S, StartGate, StatePersistence
 from vtms_ecu.persistence.store import LoadOutcome, check_state_path
@@ -36,10 +36,6 @@ if TYPE_CHECKING:
 
 __all__ = ["CorePersistence", "attach"]
 
-_COOLANT_SENSOR_FAULTS = (
-    FaultFlag.COOLANT_DATA_TIMEOUT | FaultFlag.COOLANT_DATA_E2E | FaultFlag.COOLANT_SENSOR_FAULT
-)
-_USABLE_E2E = ("initial", "ok", "ok_some_lost")
 _SEVERITY = {
     ServiceMode.INIT: 3,
     ServiceMode.FALLBACK: 2,
@@ -104,10 +100,12 @@ class CorePersistence:
     # -- the core's hook -------------------------------------------------------------------
 
     def initial_state(self, verdict: TickVerdict, t_ns: int) -> State | None:
-        coolant = _measured_coolant(verdict, self.core)
+        coolant = _number(verdict.measurement_K)  # the plausible coolant sensor value, if any
         self.plan = self.store.plan(self.wall_ns(), coolant, _measured_ambient(verdict))
         self.gate = StartGate(self.store.model, self.plan, self.store.params)
-        self._report_restored(not self.plan.untrusted or self.gate.complete, t_ns)
+        # The supervision holds its own mode for an untrusted state; the gate's hold-back in
+        # `adjust` applies in any case.
+        self.core.report_restored(not self.plan.untrusted or self.gate.complete, t_ns)
         return self.plan.state
 
     def after_step(self, before: State, after: State, inputs: Inputs, dt_s: float) -> None:
@@ -115,14 +113,7 @@ class CorePersistence:
         if gate is not None and not gate.complete:
             gate.step(before, after, inputs, dt_s)
             if gate.complete and self.plan is not None and self.plan.untrusted:
-                self._report_restored(True, None)
-
-    def _report_restored(self, trusted: bool, t_ns: int | None) -> None:
-        # Supervision that knows about restored states holds its own mode for them; the
-        # gate's hold-back in `adjust` applies in any case.
-        report = getattr(self.core, "report_restored", None)
-        if report is not None:
-            report(trusted, t_ns)
+                self.core.report_restored(True, None)
 
     def adjust(self, verdict: TickVerdict) -> TickVerdict:
         # The ambient stored with the state: the last measured one; a substitute only while
@@ -149,19 +140,6 @@ class CorePersistence:
         return dataclasses.replace(
             verdict, mode=mode, qualifiers=qualifiers, faults=verdict.faults | gate.fault
         )
-
-
-def _measured_coolant(verdict: TickVerdict, core: ServiceCore) -> float | None:
-    """The plausible coolant sensor value at this tick, if the supervision has one."""
-    if hasattr(verdict, "measurement_K"):  # supervision that names it
-        return _number(verdict.measurement_K)
-    # Supervision v1 gives the measured coolant as the cold-start temperature, else the
-    # ambient: a sensor that never sent a usable frame, or has a fault, measured nothing.
-    counters = core.counters()
-    seen = sum(counters.get(f"rx.CoolantData.{s}", 0) for s in _USABLE_E2E)
-    if not seen or verdict.faults & _COOLANT_SENSOR_FAULTS:
-        return None
-    return _number(verdict.initial_temp_K)
 
 
 def _measured_ambient(verdict: TickVerdict) -> float | None:
