@@ -4,53 +4,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import can
 import pytest
 from cantools.database import Database
+from service_frames import InputFrames
 
-from vtms_ecu.canio.codec import make_encoder
-from vtms_ecu.canio.dbc import INPUT_MESSAGES, load_database
+from vtms_ecu.canio.dbc import load_database
 from vtms_ecu.service.core import ServiceCore
 from vtms_ecu.vehicle import Vehicle, load_vehicle
 
 _REPO_DBC = Path(__file__).resolve().parents[2] / "dbc" / "vtms_ecu.dbc"
-MS = 1_000_000
-
-#: Nominal values of each input message in DBC units: a warm engine at part load.
-NOMINAL: dict[str, dict[str, float]] = {
-    "EngineData": {"EngineSpeed": 2000.0, "BMEP": 8.0, "EngineRunning": 1},
-    "VehicleData": {"VehicleSpeed": 50.0, "AmbientTemp": 20.0},
-    "CoolantData": {"CoolantTempEngineOut": 20.0, "CoolantPumpDuty": 127.5, "FanDuty": 0.0},
-}
-
-
-class InputFrames:
-    """Protected input frames as the vehicle sends them (one E2E counter per message)."""
-
-    def __init__(self, db: Database) -> None:
-        self.db = db
-        self.encoders = {name: make_encoder(db, name) for name in INPUT_MESSAGES}
-        self.cycle_ns = {
-            name: int(db.get_message_by_name(name).cycle_time) * MS for name in INPUT_MESSAGES
-        }
-
-    def frame(self, name: str, **values: float) -> can.Message:
-        encoder = self.encoders[name]
-        data = encoder.encode({**NOMINAL[name], **values})
-        return can.Message(arbitration_id=encoder.frame_id, is_extended_id=False, data=data)
-
-    def nominal(self, t0_ns: int, t1_ns: int, skip: tuple[str, ...] = ()):
-        """Every input frame at its cycle in [t0, t1): (frame, t_ns), time-ordered."""
-        out = []
-        for name, cycle in self.cycle_ns.items():
-            if name in skip:
-                continue
-            t = t0_ns
-            while t < t1_ns:
-                out.append((t, list(self.cycle_ns).index(name), name))
-                t += cycle
-        out.sort()
-        return [(self.frame(name), t) for t, _, name in out]
 
 
 @pytest.fixture(scope="session")

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from service_frames import MS, InputFrames
 
-from conftest import MS, InputFrames
 from vtms_ecu.canio.dbc import e2e_data_id
 from vtms_ecu.canio.e2e import E2EChecker, E2EProtector, E2EStatus
 from vtms_ecu.canio.faults import FaultFlag, Qualifier, ServiceMode

@@ -10,8 +10,8 @@ import threading
 import can
 import pytest
 from can.interfaces.virtual import VirtualBus
+from service_frames import MS, InputFrames
 
-from conftest import MS, InputFrames
 from vtms_ecu.canio.faults import FaultFlag
 from vtms_ecu.service.clock import FakeClock
 from vtms_ecu.service.core import ServiceCore

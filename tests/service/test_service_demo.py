@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import can
 import pytest
+from service_frames import MS
 
-from conftest import MS
 from vtms_ecu.canio.dbc import INPUT_MESSAGES, e2e_data_id
 from vtms_ecu.canio.e2e import E2EChecker, E2EStatus
 from vtms_ecu.cli.main import main
