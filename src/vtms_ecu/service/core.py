@@ -5,10 +5,11 @@ demo, replay) hands it each received frame with its time (:meth:`ServiceCore.on_
 calls :meth:`ServiceCore.tick` at each scheduled tick time; ``tick`` returns the output frames
 due at that time. The same frames and times give the same outputs, bit for bit.
 
-Per frame: E2E check and decode (:class:`~vtms_ecu.canio.codec.InputDecoder`), SI conversion,
-then the supervisor's verdict. Per tick: the supervisor's verdict (faults, mode, qualifiers,
+Per frame: E2E check and decode, SI conversion, then the supervisor's verdict
+(:mod:`vtms_ecu.service.inputs`). Per tick: the supervisor's verdict (faults, mode, qualifiers,
 model inputs with substitutes), one model step over the time since the previous tick, and the
-outputs ``VirtualTemps``/``VirtualTempStatus`` when their DBC cycle time is due.
+outputs ``VirtualTemps``/``VirtualTempStatus`` when their DBC cycle time is due
+(:mod:`vtms_ecu.service.outputs`).
 
 Before the supervision leaves INIT the model does not run: the frames carry the cold-start
 temperature estimate with qualifier NotAvailable. A model state that is not finite or leaves
@@ -19,27 +20,23 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Iterable, Iterator, Mapping
-from dataclasses import dataclass, field
+from collections.abc import Iterable, Iterator
 from types import MappingProxyType
-from typing import Protocol
 
 import can
 import numpy as np
 from cantools.database import Database
 
-from vtms_ecu.canio.codec import EncodeError, FrameEncoder, InputDecoder, make_encoder, si_inputs
-from vtms_ecu.canio.dbc import INPUT_MESSAGES, OUTPUT_MESSAGES, load_database
+from vtms_ecu.canio.dbc import INPUT_MESSAGES, cycle_time_ns, load_database
 from vtms_ecu.canio.faults import FaultFlag, Qualifier, ServiceMode
-from vtms_ecu.canio.units import ZERO_DEGC_K, K_to_degc
+from vtms_ecu.canio.units import K_to_degc
 from vtms_ecu.config import ServiceConfig
 from vtms_ecu.errors import ConfigError
 from vtms_ecu.model.network import Inputs, Model, State
 from vtms_ecu.model.observer import Observer, hot_state, reinitialise
-from vtms_ecu.model.params import ENGINE_OUTLET, HEAD_JACKET, N_NODES, OIL, VALVE_BRIDGE
+from vtms_ecu.model.params import ENGINE_OUTLET, N_NODES
 from vtms_ecu.supervision.model_monitor import ModelCheck
 from vtms_ecu.supervision.supervisor import (
-    INPUT_SIGNALS,
     Qualifiers,
     SupervisionParams,
     Supervisor,
@@ -47,7 +44,10 @@ from vtms_ecu.supervision.supervisor import (
 )
 from vtms_ecu.vehicle import Vehicle, load_vehicle
 
+from .inputs import RECEIVE_COUNTERS, Receiver, si_limits
 from .logfmt import RateLimiter
+from .outputs import OUTPUT_NODES, OutputFrames
+from .status import CoreSnapshot, CoreStatus, StartHook
 
 __all__ = [
     "OUTPUT_NODES",
@@ -60,18 +60,9 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 _NS = 1_000_000_000
-_MS_PER_NS = 1e-6
 
-#: Published virtual temperatures: SI name -> (model node, DBC signal).
-OUTPUT_NODES: dict[str, tuple[int, str]] = {
-    "temp_stagnant_coolant_K": (HEAD_JACKET, "StagnantCoolantTemp"),
-    "temp_valve_bridge_K": (VALVE_BRIDGE, "ValveBridgeTemp"),
-    "temp_coolant_engine_out_model_K": (ENGINE_OUTLET, "CoolantTempEngineOutModel"),
-    "temp_oil_K": (OIL, "OilTempModel"),
-}
 #: Bounds of every node of a sane model state [K]: far beyond any engine, short of nonsense.
 STATE_BOUNDS_K = (150.0, 2000.0)
-_LOOP_LAG_MAX_MS = 6553.5
 _INVALID = ModelCheck(math.nan, False, False, math.nan, math.nan)
 
 
@@ -81,61 +72,6 @@ def supervision_params_for(vehicle: Vehicle) -> SupervisionParams:
         fallback_engine_speed_rad_s=vehicle.engine.rated_speed_rad_s,
         fallback_bmep_Pa=vehicle.engine.full_load_bmep_Pa,
     )
-
-
-class StartHook(Protocol):
-    """See :meth:`ServiceCore.set_start_hook`."""
-
-    def initial_state(self, verdict: TickVerdict, t_ns: int) -> State | None: ...
-
-    def after_step(self, before: State, after: State, inputs: Inputs, dt_s: float) -> None: ...
-
-    def adjust(self, verdict: TickVerdict) -> TickVerdict: ...
-
-
-@dataclass(frozen=True)
-class CoreSnapshot:
-    """What must survive a restart: the model state and the vehicle it belongs to.
-
-    ``model_state`` is None while the model has not started. ``supervision`` is reserved for
-    supervision state that must survive (None in this version).
-    """
-
-    t_ns: int
-    vehicle_id: str
-    vehicle_digest: str
-    model_state: State | None
-    supervision: Mapping[str, object] | None = None
-
-
-@dataclass(frozen=True)
-class CoreStatus:
-    """The core after its latest tick, for the terminal view, metrics and replay.
-
-    ``temps_K`` are the published virtual temperatures by SI name (:data:`OUTPUT_NODES`), as
-    published (the cold-start estimate during INIT). ``counters`` is a copy.
-    """
-
-    t_ns: int | None
-    mode: ServiceMode
-    faults: FaultFlag
-    qualifiers: Qualifiers
-    temps_K: Mapping[str, float]
-    loop_lag_ns: int
-    model_running: bool
-    inputs: Mapping[str, float | bool | None]
-    substituted: tuple[str, ...]
-    counters: Mapping[str, int]
-    #: Age of the last used frame of each input message at the latest tick [ns]; None: never.
-    input_age_ns: Mapping[str, int | None] = field(default_factory=dict)
-
-
-@dataclass
-class _Output:
-    encoder: FrameEncoder
-    cycle_ns: int
-    next_due_ns: int | None = None
-    counter_key: str = field(default="")
 
 
 class ServiceCore:
@@ -163,55 +99,30 @@ class ServiceCore:
         self.dt_s = self.period_ns / _NS
         self._model = Model(vehicle.thermal)
         self._observer = Observer(self._model)  # state correction from the coolant sensor
-        self._decoder = InputDecoder(db)
-        cycle_ns = {
-            name: int(db.get_message_by_name(name).cycle_time) * 1_000_000
-            for name in (*INPUT_MESSAGES, *OUTPUT_MESSAGES)
-        }
+        cycle_ns = {name: cycle_time_ns(db, name) for name in INPUT_MESSAGES}
         self._supervision_params = supervision or supervision_params_for(vehicle)
         self._supervisor = Supervisor(
-            cycle_times_ns={name: cycle_ns[name] for name in INPUT_MESSAGES},
-            limits=_si_limits(db),
+            cycle_times_ns=cycle_ns,
+            limits=si_limits(db),
             params=self._supervision_params,
         )
-        self._outputs = {
-            name: _Output(make_encoder(db, name), cycle_ns[name], counter_key=f"tx.{name}")
-            for name in OUTPUT_MESSAGES
-        }
-        for name, out in self._outputs.items():
-            if out.cycle_ns % self.period_ns:
-                raise ConfigError(
-                    f"dt_s: {self.dt_s:g} s does not divide the {out.cycle_ns / 1e6:g} ms "
-                    f"cycle time of {name}"
-                )
-        temps_message = db.get_message_by_name("VirtualTemps")
-        #: DBC range of each published temperature [degC]; a state beyond it is invalid.
-        self._ranges = {s.name: (float(s.minimum), float(s.maximum)) for s in temps_message.signals}
-        self._published_bounds_K = tuple(
-            (node, *(b + ZERO_DEGC_K for b in self._ranges[signal]))
-            for node, signal in OUTPUT_NODES.values()
-        )
+        self._outputs = OutputFrames(db, self.period_ns)
         self._count: dict[str, int] = {
             key: 0
             for key in (
-                "rx.total",
-                "rx.used",
-                "rx.rejected",
-                "rx.not_input",
-                "rx.error_frame",
-                "rx.remote_frame",
-                *(f"rx.{m}.implausible" for m in INPUT_MESSAGES),
+                *RECEIVE_COUNTERS,
                 "tick.count",
                 "tick.deadline_missed",
                 "model.steps",
                 "model.start",
                 "model.reinit",
                 "tx.encode_error",
-                *(out.counter_key for out in self._outputs.values()),
+                *self._outputs.counter_keys,
             )
         }
         self._limiter = RateLimiter(_log)
-        self._last_used_ns: dict[str, int | None] = dict.fromkeys(INPUT_MESSAGES)
+        self._receiver = Receiver(db, self._supervisor, self._count, self._limiter)
+        self._decoder = self._receiver.decoder
         self._state: State | None = None
         self._restored: State | None = None
         self._last_tick_ns: int | None = None
@@ -238,51 +149,13 @@ class ServiceCore:
 
     def on_frame(self, msg: can.Message, t_ns: int) -> bool:
         """Account for one received frame at ``t_ns``; True if its values were used."""
-        if msg.is_error_frame:
-            self._count["rx.error_frame"] += 1
-            return False
-        if msg.is_remote_frame:
-            self._count["rx.remote_frame"] += 1
-            return False
-        return self.on_data(msg.arbitration_id, msg.data, t_ns, msg.is_extended_id)
+        return self._receiver.on_frame(msg, t_ns)
 
     def on_data(
         self, arbitration_id: int, data: bytes | bytearray, t_ns: int, is_extended: bool = False
     ) -> bool:
         """:meth:`on_frame` for a bare (ID, payload); never raises on any payload."""
-        count = self._count
-        count["rx.total"] += 1
-        decoded = self._decoder.decode(arbitration_id, data, t_ns, is_extended)
-        if decoded is None:
-            count["rx.not_input"] += 1
-            return False
-        name = decoded.message
-        if not decoded.status.usable:
-            count["rx.rejected"] += 1
-            self._supervisor.on_frame(name, t_ns, False, {})
-            self._limiter.log(
-                logging.WARNING,
-                (name, decoded.status),
-                t_ns,
-                "frame_rejected",
-                message=name,
-                status=decoded.status.value,
-            )
-            return False
-        verdict = self._supervisor.on_frame(name, t_ns, True, si_inputs(decoded.values))
-        count["rx.used"] += 1
-        self._last_used_ns[name] = t_ns
-        if verdict.rejected_signals:
-            count[f"rx.{name}.implausible"] += 1
-            self._limiter.log(
-                logging.WARNING,
-                (name, "implausible"),
-                t_ns,
-                "signal_implausible",
-                message=name,
-                signals=",".join(verdict.rejected_signals),
-            )
-        return True
+        return self._receiver.on_data(arbitration_id, data, t_ns, is_extended)
 
     # ------------------------------------------------------------------ ticks
     def tick(self, t_ns: int, lag_ns: int = 0, deadline_missed: bool = False) -> list[can.Message]:
@@ -309,8 +182,16 @@ class ServiceCore:
         if self._start_hook is not None:
             verdict = self._start_hook.adjust(verdict)
         self._verdict = verdict
-        self._temps_K = self._published_temps(verdict)
-        return self._due_frames(t_ns, verdict)
+        self._temps_K = self._outputs.published_temps(self._state, verdict)
+        return self._outputs.due(
+            t_ns,
+            verdict,
+            self._temps_K,
+            self._external_faults,
+            self._lag_ns,
+            self._count,
+            self._limiter,
+        )
 
     def _start_model(self, verdict: TickVerdict, t_ns: int) -> None:
         self._count["model.start"] += 1
@@ -344,7 +225,9 @@ class ServiceCore:
         temps = state.temps_K
         lo, hi = STATE_BOUNDS_K
         sane = bool(np.all(np.isfinite(temps))) and lo <= temps.min() and temps.max() <= hi
-        if not sane or not all(a <= temps[node] <= b for node, a, b in self._published_bounds_K):
+        if not sane or not all(
+            a <= temps[node] <= b for node, a, b in self._outputs.published_bounds_K
+        ):
             self._reinit(verdict, t_ns, "state not finite or out of bounds")
             return self._supervisor.on_model(t_ns, _INVALID)
         final = self._supervisor.on_model(
@@ -392,56 +275,6 @@ class ServiceCore:
             vehicle_speed_m_s=0.0,
         )
         return hot_state(self._model, temp_K, fallback)
-
-    def _published_temps(self, verdict: TickVerdict) -> dict[str, float]:
-        if self._state is None:
-            return {name: verdict.initial_temp_K for name in OUTPUT_NODES}
-        temps = self._state.temps_K
-        out = {name: float(temps[node]) for name, (node, _signal) in OUTPUT_NODES.items()}
-        out["temp_valve_bridge_K"] += verdict.valve_bridge_margin_K  # in FALLBACK: errs hot
-        return out
-
-    def _due_frames(self, t_ns: int, verdict: TickVerdict) -> list[can.Message]:
-        frames: list[can.Message] = []
-        for name, out in self._outputs.items():
-            if out.next_due_ns is not None and t_ns < out.next_due_ns:
-                continue
-            due = t_ns if out.next_due_ns is None else out.next_due_ns + out.cycle_ns
-            out.next_due_ns = due if due > t_ns else t_ns + out.cycle_ns
-            try:
-                payload = out.encoder.encode(self._values(name, verdict))
-            except EncodeError as exc:  # cannot happen with clamped values; never fatal
-                self._count["tx.encode_error"] += 1
-                self._limiter.log(
-                    logging.ERROR, ("encode", name), t_ns, "encode_error", message=name, error=exc
-                )
-                continue
-            self._count[out.counter_key] += 1
-            frames.append(
-                can.Message(
-                    timestamp=t_ns / _NS,
-                    arbitration_id=out.encoder.frame_id,
-                    is_extended_id=out.encoder.is_extended,
-                    data=payload,
-                )
-            )
-        return frames
-
-    def _values(self, name: str, verdict: TickVerdict) -> dict[str, float]:
-        if name == "VirtualTemps":
-            return {
-                signal: _clamp_degc(self._temps_K[si], self._ranges[signal])
-                for si, (_node, signal) in OUTPUT_NODES.items()
-            }
-        q = verdict.qualifiers
-        return {
-            "StagnantCoolantTempQual": int(q.stagnant_coolant),
-            "ValveBridgeTempQual": int(q.valve_bridge),
-            "CoolantTempEngineOutModelQual": int(q.coolant_engine_out_model),
-            "ServiceMode": int(verdict.mode),
-            "FaultFlags": int(verdict.faults | self._external_faults),
-            "LoopLag": min(round(self._lag_ns * _MS_PER_NS, 1), _LOOP_LAG_MAX_MS),
-        }
 
     # ------------------------------------------------------------------ hooks
     def set_start_hook(self, hook: StartHook | None) -> None:
@@ -533,7 +366,7 @@ class ServiceCore:
                     name: None
                     if used is None or self._last_tick_ns is None
                     else self._last_tick_ns - used
-                    for name, used in self._last_used_ns.items()
+                    for name, used in self._receiver.last_used_ns.items()
                 }
             ),
         )
@@ -560,26 +393,3 @@ def drive_frames(
         core.on_frame(msg, t_ns)
     if next_ns is not None:
         yield next_ns, core.tick(next_ns)
-
-
-def _si_limits(db: Database) -> dict[str, tuple[float, float]]:
-    """The DBC's physical range of each input signal, in SI units."""
-    limits: dict[str, tuple[float, float]] = {}
-    wanted = {name for names in INPUT_SIGNALS.values() for name in names}
-    for message_name in INPUT_MESSAGES:
-        for signal in db.get_message_by_name(message_name).signals:
-            lo = si_inputs({signal.name: signal.minimum})
-            hi = si_inputs({signal.name: signal.maximum})
-            for si_name, lo_value in lo.items():
-                hi_value = hi[si_name]
-                if si_name in wanted and _is_number(lo_value) and _is_number(hi_value):
-                    limits[si_name] = (float(lo_value), float(hi_value))
-    return limits
-
-
-def _is_number(value: object) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
-
-
-def _clamp_degc(temp_K: float, bounds: tuple[float, float]) -> float:
-    return min(max(K_to_degc(temp_K), bounds[0]), bounds[1])
