@@ -134,25 +134,29 @@ def test_reusing_the_propagator_never_changes_a_result(vehicle_params, with_effe
 
 
 def test_effects_act_through_both_parts_of_the_step(vehicle_params) -> None:
-    """An effect's conductance to ambient removes exactly its trapezoidal heat, nothing else."""
+    """An effect's conductance to ambient removes exactly its trapezoidal heat, booked as
+    rejected heat, and the step's energy balance still closes."""
     g_effect = 50.0  # W/K at 100 km/h
     cruise = Inputs(2000 * RPM, 6e5, 100 / 3.6, AMBIENT_K, True)
     model = Model(with_effects(vehicle_params, [SurfaceConvection((g_effect,))]))
     plain = Model(vehicle_params)
     state = ref = State.from_temps(np.full(N_NODES, 360.0), 360.0, 0.0)
     dt = 0.1
-    effect_J = unaccounted_J = 0.0
+    effect_J = booked_J = unaccounted_J = 0.0
     for _ in range(100):
         new, info = model.step(state, cruise, dt)
         ref, _ = plain.step(ref, cruise, dt)
         mean_K = 0.5 * (state.temps_K[CRANKCASE] + new.temps_K[CRANKCASE])
         effect_J += g_effect * (mean_K - AMBIENT_K) * dt
-        # StepInfo does not count an effect's boundary heat: it is what the balance misses.
+        # Rejected heat beyond the radiator and the base ambient losses: the effect's.
+        booked_J += info.rejected_J - (info.radiator_heat_W + info.ambient_heat_W) * dt
         unaccounted_J += info.heat_in_J - info.rejected_J - info.stored_J
         state = new
     assert effect_J > 1e4
     # Both sides are the same trapezoidal integral: equal to round-off (1e-9 of ~3e4 J).
-    assert unaccounted_J == pytest.approx(effect_J, rel=1e-9)
+    assert booked_J == pytest.approx(effect_J, rel=1e-9)
+    # Round-off of ~1e6 J step energies over 100 steps.
+    assert abs(unaccounted_J) < 1e-6 * effect_J
     assert state.temps_K[CRANKCASE] < ref.temps_K[CRANKCASE] - 0.5
 
 

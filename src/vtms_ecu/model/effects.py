@@ -130,6 +130,10 @@ class Effect:
     acts_on: ClassVar[str] = ""  # node name (or the measurement of that node)
     parameters: ClassVar[tuple[EffectParameter, ...]] = ()
     has_terms: ClassVar[bool] = False  # runtime patterns and weights
+    # Where the network's energy accounting books the heat the runtime terms put in (or take
+    # out): "input" (heat input, like the wall heat and friction) or "rejected" (heat leaving
+    # to a boundary, booked as rejected heat with the opposite sign). Effects with terms say.
+    heat_role: ClassVar[str] = ""
     filters_measurement: ClassVar[bool] = False
 
     def __post_init__(self) -> None:
@@ -201,6 +205,7 @@ class SurfaceConvection(Effect):
         ),
     )
     has_terms: ClassVar[bool] = True
+    heat_role: ClassVar[str] = "rejected"
 
     def patterns(self) -> list[FloatArray]:
         return _to_boundary(CRANKCASE)
@@ -230,6 +235,7 @@ class CabinHeater(Effect):
         EffectParameter("ua_W_per_K", 0.0, 1000.0, 10.0, 50.0, "heater core UA at <= 0 degC"),
     )
     has_terms: ClassVar[bool] = True
+    heat_role: ClassVar[str] = "rejected"
     comfort_K: ClassVar[float] = ZERO_DEGC_K + 20.0
     full_K: ClassVar[float] = ZERO_DEGC_K
 
@@ -263,6 +269,7 @@ class EgrCooler(Effect):
         EffectParameter("share", 0.0, 0.3, 0.005, 0.02, "fuel power share into the coolant"),
     )
     has_terms: ClassVar[bool] = True
+    heat_role: ClassVar[str] = "input"
     full_bmep_Pa: ClassVar[float] = 6.0e5
     closed_bmep_Pa: ClassVar[float] = 10.0e5
 
@@ -292,6 +299,7 @@ class ColdOilFriction(Effect):
         EffectParameter("gain", 0.0, 5.0, 0.05, 0.3, "extra friction at 20 degC oil / base"),
     )
     has_terms: ClassVar[bool] = True
+    heat_role: ClassVar[str] = "input"
     fade_K: ClassVar[float] = ZERO_DEGC_K + 80.0
     cold_K: ClassVar[float] = ZERO_DEGC_K + 20.0
 
@@ -341,6 +349,7 @@ class AirRecirculation(Effect):
         EffectParameter("rise_K", 0.0, 60.0, 1.0, 5.0, "inlet air rise at standstill"),
     )
     has_terms: ClassVar[bool] = True
+    heat_role: ClassVar[str] = "rejected"
     fade_speed_m_s: ClassVar[float] = 20.0 * KMH
 
     def patterns(self) -> list[FloatArray]:

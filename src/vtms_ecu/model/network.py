@@ -187,30 +187,41 @@ class Model:
         source.append(fric)
         # An effect's pattern may act on the block, the column or both: its weight goes to
         # each part that is not zero.
+        # The heat an effect puts into the network over a step is booked by its `heat_role`:
+        # a block part with weight w adds -w (1' P) T, integrated by one more integral row
+        # (1' P) per block part; a column part adds -w sum(column) (constant over the step).
         self._effects = tuple(e for e in p.effects if e.has_terms)  # model/effects.py
         routes = []
+        effect_rows: list[FloatArray] = []
         for effect in self._effects:
+            if effect.heat_role not in ("input", "rejected"):
+                raise ValueError(f"{effect.name}: heat_role must be 'input' or 'rejected'")
             route = []
             for pattern in effect.patterns():
                 block, column = pattern.copy(), np.zeros((n1, n1))
                 block[:, _ONE] = 0.0
                 column[:_N, _ONE] = pattern[:_N, _ONE]
                 to_block, to_column = bool(np.any(block)), bool(np.any(column))
+                row = -1
                 if to_block:
                     conductance.append(block)
+                    row = 2 + len(effect_rows)
+                    effect_rows.append(block[:_N, :_N].sum(axis=0))
                 if to_column:
                     source.append(column)
-                route.append((to_block, to_column))
-            routes.append((effect, tuple(route)))
+                route.append((to_block, to_column, row, -float(column[:_N, _ONE].sum())))
+            routes.append((effect, effect.heat_role == "input", tuple(route)))
         self._effect_routes = tuple(routes)
         # Row-scale by 1/C: the patterns then build A = C^-1 L (the constant row stays zero).
         inv_c_aug = 1.0 / np.append(c, 1.0)
         g_stack = as_pattern_stack(conductance, n1) * inv_c_aug[None, :, None]
         s_stack = as_pattern_stack(source, n1) * inv_c_aug[None, :, None]
         self._g_block = g_stack[:, :_N, :_N].copy()
-        integral_rows = np.zeros((2, _N))
+        integral_rows = np.zeros((2 + len(effect_rows), _N))
         integral_rows[0] = amb  # ambient losses: amb . integral(T)
         integral_rows[1, RADIATOR] = 1.0  # radiator node: integral(T_radiator)
+        for i, rows_i in enumerate(effect_rows):  # the effects' block parts: (1' P) . integral(T)
+            integral_rows[2 + i] = rows_i
         self._op = StepOperator(g_stack, s_stack, integral_rows, c)
         self._c = c
         self._amb_total = float(amb.sum())
@@ -424,19 +435,19 @@ class Model:
             sw += self._no_gas
         friction = friction_W(self._friction_k, speed, temps[OIL]) if running else 0.0
         sw.append(friction)
+        effect_weights: list[tuple[float, tuple[bool, bool, int, float]]] = []
         if self._effects:
             ctx = EffectContext(
                 temps, t_amb, v_vehicle, speed, inputs.bmep_Pa, fuel, friction, m_pump,
                 m_heater * cp_c, opening, g_rad, fan_duty,
             )  # fmt: skip
             cw = list(cw)
-            for effect, route in self._effect_routes:
-                for value, (to_block, to_column) in zip(
-                    effect.weights(ctx, effect.values), route, strict=True
-                ):
-                    if to_block:
+            for effect, _, route in self._effect_routes:
+                for value, part in zip(effect.weights(ctx, effect.values), route, strict=True):
+                    effect_weights.append((value, part))
+                    if part[0]:
                         cw.append(value)
-                    if to_column:
+                    if part[1]:
                         sw.append(value)
 
         # With both pumps standing the conductances stay the same from step to step: build
@@ -444,16 +455,17 @@ class Model:
         # inputs hardly ever repeat exactly: solve the step directly (cheaper than a rebuild).
         # The choice depends on the arguments only, so the step stays a pure function.
         if m_pump > 0.0 or m_oil > 0.0:
-            x1, (amb_int, rad_int), energy_1, energy_0, substeps = self._op.direct(
-                state.x, cw, sw, dt_s
-            )
+            x1, integrals, energy_1, energy_0, substeps = self._op.direct(state.x, cw, sw, dt_s)
         else:
-            x1, (amb_int, rad_int), energy_1, energy_0, substeps = self._op.step(
-                temps, cw, sw, dt_s
-            )
-        radiator_J = g_rad * (rad_int - t_amb * dt_s)
-        ambient_J = amb_int - self._amb_total * t_amb * dt_s
+            x1, integrals, energy_1, energy_0, substeps = self._op.step(temps, cw, sw, dt_s)
+        radiator_J = g_rad * (integrals[1] - t_amb * dt_s)
+        ambient_J = integrals[0] - self._amb_total * t_amb * dt_s
         heat_in_J = (wall_W + friction) * dt_s
+        rejected_J = radiator_J + ambient_J
+        if effect_weights:
+            effects_in_J, effects_out_J = self._effect_heat_J(effect_weights, integrals, dt_s)
+            heat_in_J += effects_in_J
+            rejected_J += effects_out_J
         info = StepInfo(
             m_pump,
             m_rad,
@@ -468,11 +480,37 @@ class Model:
             radiator_J / dt_s,
             ambient_J / dt_s,
             heat_in_J,
-            radiator_J + ambient_J,
+            rejected_J,
             energy_1 - energy_0,
             substeps,
         )
         return State(x1, pellet, opening, fan_on), info
+
+    def _effect_heat_J(
+        self,
+        effect_weights: list[tuple[float, tuple[bool, bool, int, float]]],
+        integrals: list[float],
+        dt_s: float,
+    ) -> tuple[float, float]:
+        """The effects' heat over a step: (booked as input, booked as rejected) [J].
+
+        `effect_weights` are the weights of the effects' parts in `_effect_routes` order.
+        """
+        heat_in = rejected = 0.0
+        parts = iter(effect_weights)
+        for _effect, is_input, route in self._effect_routes:
+            into_J = 0.0  # heat this effect put into the network
+            for _ in route:
+                w, (_, to_column, row, column_sum) = next(parts)
+                if row >= 0:
+                    into_J -= w * integrals[row]
+                if to_column:
+                    into_J += w * column_sum * dt_s
+            if is_input:
+                heat_in += into_J
+            else:
+                rejected -= into_J
+        return heat_in, rejected
 
     def friction_power_W(self, speed_rad_s: float, temp_oil_K: float) -> float:
         """Friction heat: FMEP(speed) at warm oil, raised by the oil's viscosity when cold."""
