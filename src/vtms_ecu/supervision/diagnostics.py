@@ -15,6 +15,8 @@ __all__ = ["FaultStatistics"]
 
 _NS = 1_000_000_000
 _BITS = tuple(FaultFlag)
+# The bits as plain ints: this runs every tick, and enum flag arithmetic costs microseconds.
+_BIT_VALUES = tuple((bit, int(bit)) for bit in _BITS)
 
 
 @dataclass
@@ -49,15 +51,17 @@ class FaultStatistics:
             return
         self._close(t_ns)
         self.ticks += 1
-        prev_faults = prev[1] if prev is not None else FaultFlag(0)
-        for bit in _BITS:
-            if faults & bit:
-                c = self._faults[bit]
-                if not prev_faults & bit:
-                    c.occurrences += 1
-                    if c.first_ns is None:
-                        c.first_ns = t_ns
-                c.last_ns = t_ns
+        now = int(faults)
+        if now:  # most ticks have no fault: nothing to count
+            before = int(prev[1]) if prev is not None else 0
+            for bit, value in _BIT_VALUES:
+                if now & value:
+                    c = self._faults[bit]
+                    if not before & value:
+                        c.occurrences += 1
+                        if c.first_ns is None:
+                            c.first_ns = t_ns
+                    c.last_ns = t_ns
         self._prev = (t_ns, faults, mode)
 
     def _close(self, t_ns: int) -> None:
@@ -67,9 +71,11 @@ class FaultStatistics:
             return
         dt = t_ns - prev[0]
         self._modes[prev[2]] += dt
-        for bit in _BITS:
-            if prev[1] & bit:
-                self._faults[bit].active_ns += dt
+        active = int(prev[1])
+        if active:
+            for bit, value in _BIT_VALUES:
+                if active & value:
+                    self._faults[bit].active_ns += dt
 
     def summary(self, t_ns: int | None = None) -> dict[str, object]:
         """Counts and durations; ``t_ns`` credits the latest sample up to that time."""
