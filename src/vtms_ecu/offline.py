@@ -29,15 +29,7 @@ def cycle_trace(
     driveline = vehicle.driveline
     if engine_off is not None:
         driveline = dataclasses.replace(driveline, hybrid_engine_off=engine_off)
-    d = drive(time_s, speed, driveline)
-    return Trace(
-        time_s=d.time_s,
-        engine_speed_rad_s=d.engine_speed_rad_s,
-        bmep_Pa=d.bmep_Pa,
-        vehicle_speed_m_s=d.vehicle_speed_m_s,
-        engine_running=d.engine_running,
-        temp_ambient_K=np.full(len(d.time_s), ambient_K),
-    )
+    return Trace.from_drive(drive(time_s, speed, driveline), ambient_K)
 
 
 def run_cycle(

@@ -159,14 +159,7 @@ def run_plant(
     t, v_kmh = route(route_name)
     d = drive(t, v_kmh / 3.6, vehicle.driveline)
     amb_K = ambient_degC + ZERO_DEGC_K
-    trace = Trace(
-        time_s=d.time_s,
-        engine_speed_rad_s=d.engine_speed_rad_s,
-        bmep_Pa=d.bmep_Pa,
-        vehicle_speed_m_s=d.vehicle_speed_m_s,
-        engine_running=d.engine_running,
-        temp_ambient_K=np.full(len(t), amb_K),
-    )
+    trace = Trace.from_drive(d, amb_K)
     params = plant_params(vehicle, effects)
     dt = 0.5
     res = simulate(Model(params), trace, dt, State.uniform(amb_K))

@@ -41,15 +41,7 @@ def drive_trace(vehicle: Vehicle, duration_s: float, seed: int, ambient_degC: fl
     time_s = np.concatenate(times)
     keep = time_s <= duration_s
     time_s, speed = time_s[keep], np.concatenate(speeds)[keep]
-    d = drive(time_s, speed, vehicle.driveline)
-    return Trace(
-        time_s=d.time_s,
-        engine_speed_rad_s=d.engine_speed_rad_s,
-        bmep_Pa=d.bmep_Pa,
-        vehicle_speed_m_s=d.vehicle_speed_m_s,
-        engine_running=d.engine_running,
-        temp_ambient_K=np.full(len(d.time_s), ambient_degC + ZERO_DEGC_K),
-    )
+    return Trace.from_drive(drive(time_s, speed, vehicle.driveline), ambient_degC + ZERO_DEGC_K)
 
 
 def plant_vehicle(vehicle: Vehicle, heat_scale: float) -> Vehicle:

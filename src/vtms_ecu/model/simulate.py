@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vtms_ecu.model.driver import DriveTrace
 from vtms_ecu.model.linalg import FloatArray
 from vtms_ecu.model.network import Inputs, Model, State
 from vtms_ecu.model.params import ENGINE_OUTLET, HEAD_JACKET, NODES, OIL, VALVE_BRIDGE
@@ -45,6 +46,18 @@ class Trace:
     temp_ambient_K: FloatArray
     coolant_pump_duty: FloatArray | None = None  # NaN where not commanded
     fan_duty: FloatArray | None = None  # NaN where the thermostatic switch decides
+
+    @classmethod
+    def from_drive(cls, d: DriveTrace, temp_ambient_K: float) -> Trace:
+        """The boundary signals of a driven speed trace at a constant ambient."""
+        return cls(
+            time_s=d.time_s,
+            engine_speed_rad_s=d.engine_speed_rad_s,
+            bmep_Pa=d.bmep_Pa,
+            vehicle_speed_m_s=d.vehicle_speed_m_s,
+            engine_running=d.engine_running,
+            temp_ambient_K=np.full(len(d.time_s), temp_ambient_K),
+        )
 
     def __post_init__(self) -> None:
         n = len(self.time_s)
