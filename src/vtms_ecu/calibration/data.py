@@ -21,6 +21,7 @@ import numpy as np
 from vtms_ecu.errors import DataError
 from vtms_ecu.model.linalg import FloatArray
 from vtms_ecu.model.simulate import Trace
+from vtms_ecu.recordings.tables import MAX_GAP_S
 
 ZERO_DEGC_K = 273.15
 RPM = 2.0 * np.pi / 60.0
@@ -83,6 +84,38 @@ class Recording:
             {k: v[sel] for k, v in self.measured_K.items()},
             {k: v[sel] for k, v in self.signals.items()},
         )
+
+
+#: A stretch without samples longer than MAX_GAP_S is a logging gap: the inputs in it are unknown.
+#: Pieces shorter than this [s] between gaps are dropped (too short to compare a warm-up).
+MIN_PIECE_S = 60.0
+#: A piece after a gap starts this much later [s]: loggers that hold the last values repeat
+#: the readings of before the gap until each value is polled again (about 1 s in the KIT logs).
+RESUME_SETTLE_S = 5.0
+
+
+def split_at_gaps(
+    rec: Recording, max_gap_s: float = MAX_GAP_S, min_piece_s: float = MIN_PIECE_S
+) -> list[Recording]:
+    """The recording cut at its logging gaps, each piece starting from its own soak state.
+
+    Across a gap the model would run on interpolated inputs while the engine did something
+    else (one KIT trip has 604 s without a row while the coolant rose from 77 to 87 degC), so
+    the pieces are compared separately, each after RESUME_SETTLE_S. A recording without gaps
+    comes back unchanged.
+    """
+    t = rec.trace.time_s - rec.trace.time_s[0]
+    cuts = np.flatnonzero(np.diff(t) > max_gap_s)
+    if cuts.size == 0:
+        return [rec]
+    starts = [0, *(cuts + 1)]
+    ends = [*cuts, len(t) - 1]
+    pieces = []
+    for a, b in zip(starts, ends, strict=True):
+        t0, t1 = float(t[a]) + (RESUME_SETTLE_S if a else 0.0), float(t[b])
+        if t1 - t0 >= min_piece_s:
+            pieces.append(rec.window(t0, t1, f"{rec.name}[{t0:.0f}-{t1:.0f}s]"))
+    return pieces
 
 
 def recording_from_frame(df: Any, name: str) -> Recording:

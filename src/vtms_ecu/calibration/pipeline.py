@@ -10,7 +10,7 @@ from typing import Any
 from vtms_ecu.calibration import fit as ft
 from vtms_ecu.calibration import parameters as cp
 from vtms_ecu.calibration import report as rp
-from vtms_ecu.calibration.data import CHANNELS, Recording, read_recording
+from vtms_ecu.calibration.data import CHANNELS, Recording, read_recording, split_at_gaps
 from vtms_ecu.calibration.loop import run_loop
 from vtms_ecu.calibration.residuals import analyse
 from vtms_ecu.calibration.vehicle_file import read_mapping, solid_cp, write_vehicle
@@ -107,9 +107,13 @@ def calibrate_files(
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     vehicle = load_vehicle(vehicle_path)
-    cal = [read_recording(p, preset, vehicle) for p in data]
+
+    def read(paths: Sequence[Path]) -> list[Recording]:
+        return [piece for p in paths for piece in split_at_gaps(read_recording(p, preset, vehicle))]
+
+    cal = read(data)
     if validate:
-        val = [read_recording(p, preset, vehicle) for p in validate]
+        val = read(validate)
     else:
         cal, val = hold_out(cal, holdout)
     return calibrate_recordings(

@@ -41,11 +41,15 @@ def role_metrics(
 
 
 def warm_up_times(preds: Sequence[ft.Prediction]) -> list[dict[str, Any]]:
-    """Time to reach 80 degC at the engine outlet, measured and model, per recording."""
+    """Time to reach 80 degC at the engine outlet, measured and model, per recording.
+
+    Recordings (or pieces after a logging gap) that start at or above 80 degC have no warm-up
+    to time and are left out.
+    """
     out = []
     for p in preds:
         ch = "coolant_engine_out_degC"
-        if ch not in p.model_K:
+        if ch not in p.model_K or p.recording.initial_K >= WARM_LEVEL_K:
             continue
         t = p.recording.trace.time_s
         meas = ft.time_to_K(t, np.nan_to_num(p.recording.measured_K[ch], nan=0.0), WARM_LEVEL_K)

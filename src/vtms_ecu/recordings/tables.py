@@ -55,6 +55,12 @@ RUNNING_MIN_RPM = 400.0
 CAROBD_AMBIENT_DEGC = 27.0
 
 RPM_TO_RAD_S = np.pi / 30
+#: A stretch without rows longer than this [s] is a logging gap: values are not held across it.
+MAX_GAP_S = 30.0
+#: Overrun (fuel cut) needs the vehicle slowing at least this much [m/s2] with the pedal released.
+OVERRUN_DECEL_M_S2 = 0.2
+#: Window of the speed slope that decides it [s] (1 km/h speed resolution at ~1 Hz).
+ACCEL_WINDOW_S = 6.0
 
 
 def _norm(name: str) -> str:
@@ -107,9 +113,25 @@ def _pick(
     return pd.DataFrame(out)
 
 
+def _hold(df: pd.DataFrame) -> pd.DataFrame:
+    """Forward-fill sparse rows, but never across a logging gap (> MAX_GAP_S without a row).
+
+    A value polled before a gap is not the value after it: one KIT trip resumes after 604 s
+    with the coolant reading of before the gap (77 degC) until the PID is polled again (87).
+    """
+    if "time_s" not in df.columns:
+        return df.ffill()
+    t = df["time_s"].to_numpy(float)
+    gap = np.zeros(len(t), dtype=bool)
+    ok = np.isfinite(t)
+    dt = np.diff(t[ok], prepend=t[ok][0]) if ok.any() else np.empty(0)
+    gap[np.flatnonzero(ok)] = dt > MAX_GAP_S
+    return df.groupby(np.cumsum(gap), sort=False).ffill()
+
+
 def _finish(df: pd.DataFrame, path: Path) -> pd.DataFrame:
     """Forward-fill sparse rows, drop the rows before every column has a value, sort by time."""
-    df = df.ffill()
+    df = _hold(df)
     required = [c for c in GENERIC_COLUMNS if c in df.columns]
     df = df.dropna(subset=required).reset_index(drop=True)
     if len(df) < 2:
@@ -157,7 +179,7 @@ def _carobd(path: Path, vehicle: Vehicle | None, options: Mapping[str, float]) -
         "coolant_engine_out_degC": ("coolant_temperature", "engine_coolant_temperature"),
     }
     df = _pick(_read_csv(path), path, wanted, ("coolant_engine_out_degC",))
-    df = df.ffill().dropna(subset=["time_s", "engine_speed_rpm", "load_pct"])
+    df = _hold(df).dropna(subset=["time_s", "engine_speed_rpm", "load_pct"])
     df = df.drop_duplicates("time_s", keep="last")
     rpm = df["engine_speed_rpm"].to_numpy(float)
     mdot = air_flow_from_load(df["load_pct"].to_numpy(float) / 100, rpm * RPM_TO_RAD_S, v)
@@ -177,13 +199,30 @@ def _clock_to_s(clock: pd.Series, path: Path) -> pd.Series:
     return s + wraps * 86400.0
 
 
+def _acceleration_m_s2(time_s: pd.Series, speed_kmh: pd.Series) -> np.ndarray:
+    """Vehicle acceleration, the speed's slope over a centred window of ACCEL_WINDOW_S."""
+    t = time_s.to_numpy(float)
+    v = speed_kmh.to_numpy(float) / 3.6
+    ok = np.isfinite(t) & np.isfinite(v)
+    if ok.sum() < 2:
+        return np.zeros(len(t))
+    half = ACCEL_WINDOW_S / 2
+    tv, vv = t[ok], v[ok]
+    ahead = np.interp(t + half, tv, vv)
+    behind = np.interp(t - half, tv, vv)
+    return (ahead - behind) / ACCEL_WINDOW_S
+
+
 def _kit_seat_leon(
     path: Path, vehicle: Vehicle | None, options: Mapping[str, float]
 ) -> pd.DataFrame:
     """KIT Seat Leon (diesel, one freshly polled PID per row): clock time, mass air flow.
 
-    Fuel is cut (motoring BMEP) while the accelerator pedal is at its released minimum with the
-    engine above 1.3 x its lowest running speed in the file (overrun).
+    Fuel is cut (motoring BMEP) in overrun: the accelerator pedal at its released minimum, the
+    engine above 1.3 x its lowest running speed in the file, and the vehicle slowing by at least
+    :data:`OVERRUN_DECEL_M_S2`. A released pedal alone is not overrun: the recordings hold
+    130 km/h with 150-200 kPa of boost and the pedal released for minutes (cruise control),
+    25-40 % of a motorway trip; coasting in gear slows the car by 0.3-0.6 m/s2 on the flat.
     """
     v = _need_vehicle(vehicle, "kit-seat-leon")
     wanted = {
@@ -197,14 +236,15 @@ def _kit_seat_leon(
     }
     df = _pick(_read_csv(path), path, wanted, ("coolant_engine_out_degC", "pedal_pct"))
     df["time_s"] = _clock_to_s(df.pop("clock"), path)
-    df = df.ffill().dropna(subset=["engine_speed_rpm", "maf_g_s"])
+    df = _hold(df).dropna(subset=["engine_speed_rpm", "maf_g_s"])
     rpm = df["engine_speed_rpm"].to_numpy(float)
     bmep = _bmep_bar(df["maf_g_s"].to_numpy(float) / 1e3, rpm, v, options)
     if "pedal_pct" in df.columns and df["pedal_pct"].notna().any():
         running = rpm >= RUNNING_MIN_RPM
         idle_rpm = np.percentile(rpm[running], 5) if running.any() else 0.0
         released = df["pedal_pct"].to_numpy(float) <= np.nanmin(df["pedal_pct"]) + 0.5
-        overrun = released & (rpm > 1.3 * idle_rpm) & running
+        slowing = _acceleration_m_s2(df["time_s"], df["vehicle_speed_kmh"]) <= -OVERRUN_DECEL_M_S2
+        overrun = released & (rpm > 1.3 * idle_rpm) & running & slowing
         bmep = np.where(overrun, v.thermal.heat_input.motoring_bmep_Pa / 1e5, bmep)
     df["bmep_bar"] = bmep
     return _finish(df, path)
