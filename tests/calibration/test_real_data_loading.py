@@ -102,6 +102,36 @@ def test_kit_released_pedal_at_steady_speed_is_powered_and_slowing_down_is_overr
     assert (df.loc[coast, "bmep_bar"] == motoring_bar).all()
 
 
+def _carobd_csv(path: Path, coolant_degC: float, intake_degC: float) -> Path:
+    header = (
+        "ENGINE_RUN_TINE (),ENGINE_RPM (),VEHICLE_SPEED (),ENGINE_LOAD (),"
+        "COOLANT_TEMPERATURE (),INTAKE_AIR_TEMP ()\n"
+    )
+    rows = [
+        f"{t}.000000, 800.000000, 0.000000, 30.000000, {coolant_degC + t}, {intake_degC},\n"
+        for t in range(5)
+    ]
+    path.write_text(header + "".join(rows))
+    return path
+
+
+@pytest.mark.parametrize(
+    ("coolant_degC", "intake_degC", "ambient_degC"),
+    [(22.0, 24.0, 24.0),   # soaked: intake air at key-on is the ambient
+     (70.0, 36.0, 27.0)],  # warm restart: the heat-soaked intake air is not; the default
+)  # fmt: skip
+def test_carobd_ambient_from_the_intake_air_of_a_soaked_start(
+    tmp_path, coolant_degC, intake_degC, ambient_degC
+) -> None:
+    vehicle = load_vehicle(TOYOTA_FILE)
+    path = _carobd_csv(tmp_path / "live.csv", coolant_degC, intake_degC)
+    df = read_table(path, "carobd", vehicle)
+    assert (df["ambient_temp_degC"] == ambient_degC).all()
+    # An explicit ambient wins.
+    df = read_table(path, "carobd", vehicle, ambient_degC=31.0)
+    assert (df["ambient_temp_degC"] == 31.0).all()
+
+
 @pytest.mark.data
 def test_seat_motorway_trip_burns_a_plausible_amount_of_fuel(shared_data) -> None:
     """The heat input's fuel over a 104 km trip: 4-7 l/100 km for a 2.0 TDI on the motorway.

@@ -53,6 +53,8 @@ OPTIONAL_COLUMNS = (
 RUNNING_MIN_RPM = 400.0
 #: carobd has no ambient sensor; its README gives 25-30 degC for the drives.
 CAROBD_AMBIENT_DEGC = 27.0
+#: A start is soaked when the first intake-air and coolant readings differ by at most this [K].
+SOAK_MATCH_K = 4.0
 
 RPM_TO_RAD_S = np.pi / 30
 #: A stretch without rows longer than this [s] is a logging gap: values are not held across it.
@@ -168,7 +170,11 @@ def _carobd(path: Path, vehicle: Vehicle | None, options: Mapping[str, float]) -
     """carOBD (Toyota Etios, ~1 Hz): run time in s, calculated load, no ambient sensor.
 
     Several rows share one run-time stamp (1-2 s resolution): the last row of a stamp is kept.
-    Ambient is ``options['ambient_degC']`` (default 27 degC, the data set's stated range).
+    Ambient is ``options['ambient_degC']`` when given; else, for a soaked start (the first
+    intake-air and coolant readings within SOAK_MATCH_K of each other: the car stood long
+    enough for both to reach the air around it), the intake air temperature at key-on, the
+    usual estimate of an engine controller without an ambient sensor; else 27 degC, the
+    middle of the data set's stated 25-30 degC.
     """
     v = _need_vehicle(vehicle, "carobd")
     wanted = {
@@ -177,15 +183,28 @@ def _carobd(path: Path, vehicle: Vehicle | None, options: Mapping[str, float]) -
         "vehicle_speed_kmh": ("vehicle_speed",),
         "load_pct": ("engine_load", "calculated_engine_load"),
         "coolant_engine_out_degC": ("coolant_temperature", "engine_coolant_temperature"),
+        "intake_air_degC": ("intake_air_temp", "intake_air_temperature"),
     }
-    df = _pick(_read_csv(path), path, wanted, ("coolant_engine_out_degC",))
+    df = _pick(_read_csv(path), path, wanted, ("coolant_engine_out_degC", "intake_air_degC"))
     df = _hold(df).dropna(subset=["time_s", "engine_speed_rpm", "load_pct"])
     df = df.drop_duplicates("time_s", keep="last")
     rpm = df["engine_speed_rpm"].to_numpy(float)
     mdot = air_flow_from_load(df["load_pct"].to_numpy(float) / 100, rpm * RPM_TO_RAD_S, v)
     df["bmep_bar"] = _bmep_bar(mdot, rpm, v, options)
-    df["ambient_temp_degC"] = float(options.get("ambient_degC", CAROBD_AMBIENT_DEGC))
+    df["ambient_temp_degC"] = float(options.get("ambient_degC", _soak_ambient_degC(df)))
     return _finish(df, path)
+
+
+def _soak_ambient_degC(df: pd.DataFrame) -> float:
+    """Ambient from the key-on readings of a soaked start (see :func:`_carobd`), else 27 degC."""
+    cols = ["intake_air_degC", "coolant_engine_out_degC"]
+    if not set(cols) <= set(df.columns):
+        return CAROBD_AMBIENT_DEGC
+    first = df[cols].dropna().head(1)
+    if first.empty:
+        return CAROBD_AMBIENT_DEGC
+    air, coolant = first.iloc[0]
+    return float(air) if abs(air - coolant) <= SOAK_MATCH_K else CAROBD_AMBIENT_DEGC
 
 
 def _clock_to_s(clock: pd.Series, path: Path) -> pd.Series:
