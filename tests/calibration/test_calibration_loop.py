@@ -8,13 +8,15 @@ import numpy as np
 import pytest
 
 from vtms_ecu.calibration import fit as ft
+from vtms_ecu.calibration import loop, plant
 from vtms_ecu.calibration import parameters as cp
-from vtms_ecu.calibration import plant
 from vtms_ecu.calibration.data import Recording
-from vtms_ecu.calibration.matrix import loop_on_plant, plant_setup
+from vtms_ecu.calibration.loop import run_loop
+from vtms_ecu.calibration.matrix import plant_setup
 from vtms_ecu.vehicle import load_vehicle
 
 TRUE = {"heat_input_scale": 1.15, "radiator_ua": 0.75}
+CH = "coolant_engine_out_degC"
 
 
 @pytest.fixture(scope="module")
@@ -58,28 +60,65 @@ DT_S = 1.0
 @pytest.fixture(scope="module")
 def no_effect(vehicle):
     setup = plant_setup(vehicle, DT_S)
-    return loop_on_plant(vehicle, (), setup, cal_routes=CAL, val_routes=VAL, max_rounds=1)
+    cal, val = plant.plant_datasets(vehicle, [], 0, CAL, VAL)
+    lr = run_loop(setup, cal, val, max_rounds=1)
+    return lr, _val_rmse(vehicle, lr.baseline, val), _val_rmse(vehicle, lr.final, val), val
 
 
 @pytest.mark.slow
-def test_no_effect_in_the_plant_adds_none(no_effect):
-    lr, base, final = no_effect
+def test_no_effect_in_the_plant_adds_none(vehicle, no_effect):
+    lr, _, _, val = no_effect
     assert lr.added == []
-    assert final <= base + 1e-9  # a round's refit may only help
+    setup, zs = plant_setup(vehicle, DT_S), loop.draws()
+    # A round's refit replaces the model only where it scores better on validation.
+    score = [loop.validation_score(setup, c, val, CH, zs) for c in (lr.baseline, lr.final)]
+    assert score[1] <= score[0] + 1e-9
+
+
+@pytest.fixture(scope="module")
+def sensor_lag(vehicle):
+    setup = plant_setup(vehicle, DT_S)
+    cal, val = plant.plant_datasets(vehicle, [plant.PLANT_EFFECTS["sensor_lag"]], 0, CAL, VAL)
+    return cal, val, run_loop(setup, cal, val, max_rounds=1)
+
+
+def _val_rmse(vehicle, cand, val):
+    setup = plant_setup(vehicle, DT_S)
+    return ft.metrics(ft.predict_all(setup, cand, val), [CH])[CH]["rmse_K"]
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=False,
-    reason="known weakness of the effect loop (issue 7): on these short routes the sensor_lag "
-    "refit stays at its 5 s start and validates short of significance; the verdict flips on "
-    "2e-11 K of model round-off, so the candidate refits are not yet robust",
-)
-def test_sensor_lag_in_the_plant_is_named_first_and_fixes_the_residual(vehicle, no_effect):
-    setup = plant_setup(vehicle, DT_S)
-    lr, base, final = loop_on_plant(vehicle, ("sensor_lag",), setup, cal_routes=CAL,
-                                    val_routes=VAL, max_rounds=2)  # fmt: skip
-    assert lr.added and lr.added[0].name == "sensor_lag"
+def test_sensor_lag_in_the_plant_is_named_first_and_fixes_the_residual(
+    vehicle, no_effect, sensor_lag
+):
+    _, val, lr = sensor_lag
+    base, final = _val_rmse(vehicle, lr.baseline, val), _val_rmse(vehicle, lr.final, val)
     reference = no_effect[2]
-    # Issue 7: half the residual, or within 0.3 K of the same calibration without the effect.
-    assert final <= 0.5 * base or final <= reference + 0.3
+    tau = lr.added[0].values[0] if lr.added else None
+    print(f"sensor lag: validation {base:.3f} -> {final:.3f} K (no-effect {reference:.3f} K),"
+          f" fitted time constant {tau} s (plant 25 s + its own sensor and hose)")  # fmt: skip
+    assert lr.added and lr.added[0].name == "sensor_lag"
+    # Issue 7: half the residual, or within 0.3 K of the same calibration without the effect;
+    # asked here with a margin of 0.3 K on the second.
+    assert final <= 0.5 * base or final <= reference
+    # The plant's lag is 25 s (its hose and 1 s sensor come on top); the warm-up's heat
+    # transfer trades against part of it. Far from the library's 5 s start either way.
+    assert tau is not None and 12.0 <= tau <= 40.0
+
+
+@pytest.mark.slow
+def test_the_verdict_does_not_move_with_noise_far_below_the_sensors(vehicle, sensor_lag):
+    # Data perturbed by 0.005 K rms, a tenth of the sensor's noise: before the refits were
+    # robust, 2e-11 K of round-off flipped this verdict.
+    cal, val, lr = sensor_lag
+    rng = np.random.default_rng(7)
+
+    def perturbed(rec):
+        meas = {k: x + rng.normal(0.0, 0.005, x.shape) for k, x in rec.measured_K.items()}
+        return Recording(rec.name, rec.trace, meas, rec.signals)
+
+    setup = plant_setup(vehicle, DT_S)
+    again = run_loop(setup, [perturbed(r) for r in cal], [perturbed(r) for r in val], max_rounds=1)
+    assert [e.name for e in again.added] == [e.name for e in lr.added] == ["sensor_lag"]
+    # The fitted size within 10 %: the warm-up's residual, which sizes the lag, is smooth.
+    assert again.added[0].values[0] == pytest.approx(lr.added[0].values[0], rel=0.1)

@@ -8,9 +8,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from vtms_ecu.calibration import fit as ft
+from vtms_ecu.calibration import loop, plant
 from vtms_ecu.calibration import parameters as cp
-from vtms_ecu.calibration import plant
-from vtms_ecu.calibration.data import read_recording, recording_from_frame
+from vtms_ecu.calibration.data import Recording, read_recording, recording_from_frame
+from vtms_ecu.calibration.matrix import plant_setup
 from vtms_ecu.calibration.pipeline import hold_out
 from vtms_ecu.calibration.vehicle_file import read_mapping, solid_cp, write_vehicle
 from vtms_ecu.errors import ConfigError, DataError
@@ -18,6 +20,7 @@ from vtms_ecu.model.effects import EFFECTS, SensorLag, first_order_lag, parse_ef
 from vtms_ecu.model.params import SOLIDS
 from vtms_ecu.vehicle import load_vehicle, reference_vehicle_path
 
+CH = "coolant_engine_out_degC"
 VALUES = {
     "heat_input_scale": 1.2,
     "htc_coolant": 0.7,
@@ -143,3 +146,39 @@ def test_can_log_decodes_into_the_same_recording(tmp_path, vehicle):
     assert got.trace.engine_speed_rad_s.max() == pytest.approx(
         rec.trace.engine_speed_rad_s.max(), rel=0.01
     )
+
+
+def _with_residual(setup, rec, cand, residual_K):
+    """The recording with its measurement replaced by the model plus a known residual."""
+    model_K = ft.predict(setup, cand, rec).model_K["coolant_engine_out_degC"]
+    meas = {"coolant_engine_out_degC": model_K - residual_K}
+    return Recording(rec.name, rec.trace, meas, rec.signals)
+
+
+def test_effective_samples_follow_the_residuals_correlation_time(vehicle):
+    setup = plant_setup(vehicle, 2.0)
+    rec = plant.run_plant(vehicle, "nedc", 20.0).recording
+    cand = ft.Candidate(cp.defaults())
+    t = rec.trace.time_s
+    white = np.random.default_rng(0).normal(0.0, 0.1, len(t))
+    n_white = loop.n_effective(setup, cand, [_with_residual(setup, rec, cand, white)], CH)
+    # White residual: one independent sample per CORRELATION_TIME_S, the floor.
+    assert n_white == pytest.approx(rec.duration_s / loop.CORRELATION_TIME_S, rel=1e-6)
+    # A residual held for minutes (a 1200 s square wave) counts a few times only.
+    held = np.where((t // 600) % 2 == 0, 0.5, -0.5)
+    n_held = loop.n_effective(setup, cand, [_with_residual(setup, rec, cand, held)], CH)
+    assert 1.0 < n_held < 0.2 * n_white
+
+
+def test_jittered_draws_are_reproducible_small_and_inside_the_bounds():
+    zs = loop.draws(4)
+    assert zs == loop.draws(4)  # the same draws for every candidate of a loop
+    cand = ft.Candidate(cp.defaults(), (SensorLag((0.0,)), EFFECTS["cabin_heater"]((1000.0,))))
+    for z in zs:
+        j = loop.jittered(cand, z)
+        assert j.values["thermostat_offset_K"] != 0.0
+        assert abs(j.values["thermostat_offset_K"]) < 5 * loop.JITTER["thermostat_offset_K"]
+        assert j.values["heat_input_scale"] == pytest.approx(1.0, rel=5 * loop.JITTER["multiplier"])
+        # Bounds hold: a lag at 0 stays at 0, a heater at its upper bound stays there.
+        assert j.effects[0].values == (0.0,)
+        assert j.effects[1].values[0] <= 1000.0

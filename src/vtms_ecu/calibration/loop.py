@@ -32,12 +32,26 @@ from vtms_ecu.model.effects import EFFECTS, Effect
 log = logging.getLogger(__name__)
 
 CORRELATION_TIME_S = 60.0
-MIN_GAIN = 0.10  # relative drop of the validation RMSE an effect must bring
+# Relative drop of the validation score an effect must bring: more than the spread between
+# refits of the same model from nearby starts (13-14 % on the reference plant's proof routes;
+# the hot phase's path dependence, see `refit`), so that a candidate's extra free parameter
+# in a rough fit does not earn it.
+MIN_GAIN = 0.20
 MIN_GAIN_K = 0.1  # and absolute: twice the noise of a good sensor, one 0.1 K step
 MAX_ROUNDS = 3
 SHORTLIST = 3  # candidates per round refitted in full after the linearised screening
-# Base parameters re-fitted with each candidate: those an added effect trades against.
+# Base parameters of the screening's Jacobian: those an added effect trades against most.
 REFIT_WITH = ("heat_input_scale", "radiator_ua", "thermostat_offset_K")
+# The verdict's validation figure (`validation_score`) is the mean over this many draws of
+# the fitted parameters, each moved by a small random step (`JITTER`, the same draws for
+# every candidate), of the median RMSE over windows of SEGMENT_S.
+DRAWS = 12
+SEGMENT_S = 600.0
+# Step sizes: multipliers (relative), shifts in their units, effects' parameters (relative).
+# Far below what the data pin down, far above the 1e-4 at which the hot phase's trajectory
+# (thermostat hysteresis) decorrelates: each draw is an independent sample of that
+# path-dependence, and their mean does not rest on one point of a rough surface.
+JITTER = {"multiplier": 0.005, "mass_shift": 0.005, "thermostat_offset_K": 0.05, "effect": 0.01}
 
 
 @dataclass
@@ -55,6 +69,106 @@ class LoopResult:
 def _val_rmse(setup: ft.Setup, cand: ft.Candidate, val: Sequence[Recording], ch: str) -> float:
     m = ft.metrics(ft.predict_all(setup, cand, val), [ch])
     return m[ch]["rmse_K"] if ch in m else math.nan
+
+
+def draws(n: int = DRAWS, seed: int = 0) -> list[dict[str, float]]:
+    """Standard-normal numbers per parameter name (base and every library effect's)."""
+    keys = [p.name for p in cp.PARAMETERS]
+    keys += [f"{name}.{p.name}" for name, cls in EFFECTS.items() for p in cls.parameters]
+    z = np.random.default_rng(seed).standard_normal((n, len(keys)))
+    return [dict(zip(keys, row.tolist(), strict=True)) for row in z]
+
+
+def jittered(cand: ft.Candidate, z: dict[str, float]) -> ft.Candidate:
+    """The candidate with every parameter moved by its `JITTER` step times z."""
+    values = {}
+    for k, x in cand.values.items():
+        if k in JITTER:
+            values[k] = x + JITTER[k] * z.get(k, 0.0)
+        else:
+            values[k] = x * math.exp(JITTER["multiplier"] * z.get(k, 0.0))
+    effects = []
+    for e in cand.effects:
+        vals = tuple(
+            min(max(v * math.exp(JITTER["effect"] * z.get(f"{e.name}.{p.name}", 0.0)), p.lo), p.hi)
+            for p, v in zip(e.parameters, e.values, strict=True)
+        )
+        effects.append(type(e)(vals))
+    return ft.Candidate(values, tuple(effects))
+
+
+def segment_rmse(setup: ft.Setup, cand: ft.Candidate, val: Sequence[Recording], ch: str) -> float:
+    """Median over the validation's SEGMENT_S windows of each window's RMSE.
+
+    Where the thermostat sits inside its hysteresis band for a long stretch (a stop-start
+    phase when hot), the level it settles at depends on the opening's history: model and
+    plant may sit a kelvin or two apart there for a quarter hour, whatever the parameters.
+    The median lets up to half the windows be such stretches without deciding the verdict.
+    """
+    out = []
+    for p in ft.predict_all(setup, cand, val):
+        if ch not in p.model_K:
+            continue
+        t = p.recording.trace.time_s
+        e = p.model_K[ch] - p.recording.measured_K[ch]
+        win = ((t - t[0]) // SEGMENT_S).astype(np.int64)
+        step = float(np.median(np.diff(t))) if t.size > 1 else SEGMENT_S
+        for w in np.unique(win):
+            x = e[(win == w) & np.isfinite(e)]
+            if x.size * step >= 0.5 * SEGMENT_S:  # a short last window does not count
+                out.append(float(np.sqrt(np.mean(x * x))))
+    return float(np.median(out)) if out else _val_rmse(setup, cand, val, ch)
+
+
+def validation_score(
+    setup: ft.Setup,
+    cand: ft.Candidate,
+    val: Sequence[Recording],
+    ch: str,
+    zs: Sequence[dict[str, float]],
+) -> float:
+    """The verdict's validation figure: `segment_rmse` averaged over the jittered draws."""
+    if not zs:
+        return segment_rmse(setup, cand, val, ch)
+    return float(np.mean([segment_rmse(setup, jittered(cand, z), val, ch) for z in zs]))
+
+
+def cal_rmse(setup: ft.Setup, plan: ft.Plan, cand: ft.Candidate) -> float:
+    """Calibration RMSE of a candidate over the whole calibration grid (all stages)."""
+    r = ft.plan_residuals(setup, plan, cand)
+    return float(np.sqrt(np.mean(r * r))) if r.size else math.nan
+
+
+# Stages of a candidate's refit: the hot stage is left out (see `refit`).
+REFIT_STAGES = ("warmup", "thermostat")
+
+
+def refit(
+    setup: ft.Setup,
+    cal: Sequence[Recording],
+    current: ft.Candidate,
+    new: Sequence[Effect],
+    max_nfev: int,
+) -> ft.Candidate:
+    """The current model with `new` effects added, re-fitted stage by stage.
+
+    The warm-up and the thermostat stage re-fit their own base parameters together with the
+    parameters of all effects: an effect trades against the base parameters of the phase it
+    acts in, which the baseline has bent to mimic it (a sensor lag shows as a slow heat
+    transfer in the warm-up). Refitting a few parameters over the whole route leaves the bent
+    ones in place, and the whole route's residual is a poor guide: in the hot phase the
+    thermostat's hysteresis makes the trajectory so sensitive to the parameters (a relative
+    change of 1e-6 moves the outlet by 0.05 K, 1e-4 by 1 K) that its local slope is noise
+    and a fit there finds lucky spots that do not validate. The warm-up's residual is
+    smooth; the thermostat stage moves the opening curves as a whole. The hot stage's
+    parameters stay as the baseline fitted them.
+    """
+    values = dict(current.values)
+    effects = (*current.effects, *new)
+    for stage in REFIT_STAGES:
+        r = ft.fit(setup, cal, stage, ft.stage_names(stage), values, effects, True, 1, max_nfev)
+        values, effects = ft.split_values(r.values, effects)
+    return ft.Candidate(values, effects)
 
 
 def screen(
@@ -101,8 +215,30 @@ def screen(
     return dict(sorted(out.items(), key=lambda kv: kv[1] if math.isfinite(kv[1]) else 1e9))
 
 
-def n_effective(val: Sequence[Recording]) -> float:
-    return max(sum(r.duration_s for r in val) / CORRELATION_TIME_S, 2.0)
+def n_effective(setup: ft.Setup, cand: ft.Candidate, val: Sequence[Recording], ch: str) -> float:
+    """Independent samples in the validation residual of `cand`: time over correlation time.
+
+    The correlation time is measured on the residual itself (twice the integral of its
+    autocorrelation up to the first zero), at least CORRELATION_TIME_S: where the thermostat's
+    hysteresis holds the model a kelvin off for minutes, those minutes count once.
+    """
+    total_s, corr_s = 0.0, []
+    for p in ft.predict_all(setup, cand, val):
+        if ch not in p.model_K:
+            continue
+        t = p.recording.trace.time_s
+        e = p.model_K[ch] - p.recording.measured_K[ch]
+        ok = np.isfinite(e)
+        e = e[ok] - np.mean(e[ok]) if ok.any() else e[:0]
+        total_s += p.recording.duration_s
+        if e.size < 3 or float(e @ e) <= 0.0:
+            continue
+        dt = float(np.median(np.diff(t[ok])))
+        acf = np.correlate(e, e, "full")[e.size - 1 :] / float(e @ e)
+        first_zero = int(np.argmax(acf <= 0.0)) or acf.size
+        corr_s.append(2.0 * float(np.sum(acf[:first_zero])) * dt)
+    corr = max(max(corr_s, default=0.0), CORRELATION_TIME_S)
+    return max(total_s / corr, 2.0)
 
 
 def run_loop(
@@ -124,26 +260,33 @@ def run_loop(
     suspects, _ = analyse(ft.predict_all(setup, baseline, [*cal, *val]), ch, capacity)
     support = effect_support(suspects)
     current = baseline
-    now = _val_rmse(setup, current, val, ch)
-    say(f"baseline: validation rmse {now:.3f} K")
-    n_eff = n_effective(val)
+    zs = draws()
+    now = validation_score(setup, current, val, ch, zs)
+    say(f"baseline: validation score {now:.3f} K (rmse {_val_rmse(setup, current, val, ch):.3f} K)")
     names = list(candidates or EFFECTS)
     # Try the effects the residual points at first (the order only matters for ties).
     names.sort(key=lambda n: -support.get(n, 0.0))
     out = LoopResult(baseline, baseline, stages, None, suspects, support)
     core_names = [n for n in REFIT_WITH if n in cp.BY_NAME]
+    plan = ft.make_plan(setup, cal, "all")
     for rnd in range(1, max_rounds + 1):
-        # The reference of the round: the current model re-fitted exactly as each candidate
-        # will be, so that a candidate is credited only for what its effect adds.
+        # The Jacobian of the screening: the current model's fit of the parameters an effect
+        # trades against most directly.
         r0 = ft.fit(setup, cal, "all", core_names, current.values, current.effects, True, 1,
                     candidate_nfev)  # fmt: skip
-        null = ft.Candidate(*ft.split_values(r0.values, current.effects))
-        null_rmse = _val_rmse(setup, null, val, ch)
+        # The reference of the round: the current model re-fitted exactly as each candidate
+        # will be, from the same start, so that a candidate is credited only for what its
+        # effect adds.
+        start = current
+        null = refit(setup, cal, start, (), candidate_nfev)
+        null_rmse = validation_score(setup, null, val, ch, zs)
+        ref_cal = min(cal_rmse(setup, plan, null), cal_rmse(setup, plan, start))
         if null_rmse < now:
             current, now = null, null_rmse
+        n_eff = n_effective(setup, current, val, ch)
         best: tuple[float, float, ft.Candidate, Effect] | None = None
-        open_names = [n for n in names if not any(e.name == n for e in current.effects)]
-        screened = screen(setup, cal, r0, null, open_names)
+        open_names = [n for n in names if not any(e.name == n for e in start.effects)]
+        screened = screen(setup, cal, r0, start, open_names)
         for name, pred_rmse in screened.items():
             say(f"round {rnd}: {name:22s} screened: calibration rmse -> {pred_rmse:.3f} K")
         # The best few by linearised gain are refitted in full; the validation data decide.
@@ -159,21 +302,18 @@ def run_loop(
                     "score": None, "significant": False, "accepted": False,
                 })  # fmt: skip
         for name in shortlist:
-            effect = EFFECTS[name].start()
-            effs = (*current.effects, effect)
-            r = ft.fit(setup, cal, "all", core_names, current.values, effs, True, 1,
-                       candidate_nfev)  # fmt: skip
-            core, fitted = ft.split_values(r.values, effs)
             # The effects already added are refitted with the candidate.
-            cand = ft.Candidate({**current.values, **core}, fitted)
-            rmse = _val_rmse(setup, cand, val, ch)
-            k = len(effect.parameters)
+            cand = refit(setup, cal, start, (EFFECTS[name].start(),), candidate_nfev)
+            added = cand.effects[-1]
+            rmse = validation_score(setup, cand, val, ch, zs)
+            cand_cal = cal_rmse(setup, plan, cand)
+            k = len(added.parameters)
             score = n_eff * math.log(max(rmse, 1e-6) ** 2 / max(now, 1e-6) ** 2) + k * math.log(
                 n_eff
             )
             # The candidate nests the current model: a fit that does not lower the
             # calibration residual has not found the effect, whatever validation says.
-            fits_better = r.rmse_K < r0.rmse_K
+            fits_better = cand_cal < ref_cal
             significant = (
                 fits_better
                 and score < 0
@@ -185,24 +325,27 @@ def run_loop(
                 "name": name,
                 "depends_on": list(EFFECTS[name].depends_on),
                 "screen_rmse_K": round(screened[name], 4),
-                "validation_rmse_K": round(rmse, 4),
-                "calibration_rmse_K": round(r.rmse_K, 4),
+                "validation_rmse_K": round(_val_rmse(setup, cand, val, ch), 4),
+                "validation_score_K": round(rmse, 4),
+                "reference_score_K": round(now, 4),
+                "calibration_rmse_K": round(cand_cal, 4),
                 "score": round(score, 3),
                 "significant": significant,
                 "accepted": False,
-                "parameters": fitted[-1].as_dict(),
+                "parameters": added.as_dict(),
             }
             out.tested.append(row)
-            say(f"round {rnd}: {name:22s} validation rmse {rmse:.3f} K score {score:+.1f}")
+            say(f"round {rnd}: {name:22s} validation score {rmse:.3f} K (reference {now:.3f} K)"
+                f" BIC {score:+.1f}")  # fmt: skip
             if significant and (best is None or score < best[0]):
-                best = (score, rmse, cand, fitted[-1])
+                best = (score, rmse, cand, added)
         if best is None:
             break
         score, rmse, cand, effect = best
         for row in out.tested:
             if row["round"] == rnd and row["name"] == effect.name:
                 row["accepted"] = True
-        say(f"round {rnd}: added {effect.name} (validation rmse {now:.3f} -> {rmse:.3f} K)")
+        say(f"round {rnd}: added {effect.name} (validation score {now:.3f} -> {rmse:.3f} K)")
         current, now = cand, rmse
         out.added.append(effect)
     if current.effects:
@@ -210,9 +353,9 @@ def run_loop(
         r = ft.fit(setup, cal, "all", [p.name for p in cp.PARAMETERS], current.values,
                    current.effects, True, 1, max_nfev)  # fmt: skip
         core, fitted = ft.split_values(r.values, current.effects)
-        refit = ft.Candidate(core, fitted)
-        if _val_rmse(setup, refit, val, ch) <= now:
-            current = refit
+        joint = ft.Candidate(core, fitted)
+        if validation_score(setup, joint, val, ch, zs) <= now:
+            current = joint
         out.final_fit = r
         out.added = list(current.effects)
     else:
