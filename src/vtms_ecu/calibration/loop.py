@@ -1,17 +1,21 @@
 """The calibration loop: calibrate, analyse the residual, try the effect library, repeat.
 
-Each round tries every effect not yet in the model: it is added at its start values and
-re-fitted on the calibration data together with the base parameters the effect trades
-against, then scored on the validation data. The score is an information criterion (BIC)
-over the validation residual,
+Each round screens every effect not yet in the model (a linearised score test), then adds
+the best few at their start values and re-fits each on the calibration data stage by stage
+(`refit`: warm-up, then thermostat, each stage's base parameters with all effects'
+parameters); the round's null model gets the same refit from the same start. Each is then
+scored on the validation data (`validation_score`: the median over 10-minute windows of the
+RMSE, averaged over small jittered draws of the parameters) with an information criterion
+(BIC),
 
-    score = n_eff * ln(rmse_new^2 / rmse_now^2) + k * ln(n_eff),
+    score = n_eff * ln(s_new^2 / s_now^2) + k * ln(n_eff),
 
-with n_eff the validation time over the residual's correlation time (one sample a minute;
-successive samples of a slow temperature are not independent) and k the effect's parameter
-count. The best candidate is accepted only if its score is negative *and* it lowers the
-validation RMSE by at least MIN_GAIN (relative) and MIN_GAIN_K (absolute, above the sensor
-noise): noise never earns an effect. The loop stops when no candidate is accepted.
+with n_eff the validation time over the residual's measured correlation time (at least a
+minute; successive samples of a slow temperature are not independent) and k the effect's
+parameter count. The best candidate is accepted only if its score is negative *and* it lowers
+the validation score by at least MIN_GAIN (relative) and MIN_GAIN_K (absolute, above the
+sensor noise), and its calibration RMSE is below the null's: noise never earns an effect.
+The loop stops when no candidate is accepted.
 """
 
 from __future__ import annotations
@@ -32,11 +36,11 @@ from vtms_ecu.model.effects import EFFECTS, Effect
 log = logging.getLogger(__name__)
 
 CORRELATION_TIME_S = 60.0
-# Relative drop of the validation score an effect must bring: more than the spread between
-# refits of the same model from nearby starts (13-14 % on the reference plant's proof routes;
-# the hot phase's path dependence, see `refit`), so that a candidate's extra free parameter
-# in a rough fit does not earn it.
-MIN_GAIN = 0.20
+# Relative drop of the validation score an effect must bring: well above the spread between
+# refits of the same model from the same start with and without a useless extra parameter
+# (2-6 % on the reference plant's proof routes; the hot phase's path dependence, see
+# `refit`), so that a candidate's extra free parameter in a rough fit does not earn it.
+MIN_GAIN = 0.10
 MIN_GAIN_K = 0.1  # and absolute: twice the noise of a good sensor, one 0.1 K step
 MAX_ROUNDS = 3
 SHORTLIST = 3  # candidates per round refitted in full after the linearised screening
