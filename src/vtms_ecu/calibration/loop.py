@@ -14,8 +14,8 @@ with n_eff the validation time over the residual's measured correlation time (at
 minute; successive samples of a slow temperature are not independent) and k the effect's
 parameter count. The best candidate is accepted only if its score is negative *and* it lowers
 the validation score by at least MIN_GAIN (relative) and MIN_GAIN_K (absolute, above the
-sensor noise), and its calibration RMSE is below the null's: noise never earns an effect.
-The loop stops when no candidate is accepted.
+sensor noise), and its calibration RMSE is below both the null's and the start's: noise
+never earns an effect. The loop stops when no candidate is accepted.
 """
 
 from __future__ import annotations
