@@ -2,10 +2,19 @@
 
 Each file of ``../shared/data`` (or ``VTMS_DATA_DIR``) goes through its import preset with the
 reference vehicle, into a .blf log with E2E, and through the replay. Figures per preset: files,
-hours of log, CPU real-time factor, and how far the model's engine-out coolant temperature is
-from the measured one (mean and RMS over the rows in ServiceMode Normal). The reference vehicle
-is a 2.0 l diesel, not these cars: the differences show what calibration has to close, they
-are no target. With ``--quick`` one file per preset.
+hours of log, CPU real-time factor, and two differences of engine-out coolant, model minus
+measured (mean and RMS):
+
+- ``coolant_error_*``: the published ``CoolantTempEngineOutModel`` over the rows in ServiceMode
+  Normal. The service's observer corrects the model with this very sensor every tick (and the
+  supervision re-initialises it at the sensor after 5 s more than 10 K apart above 45 degC), so
+  this says how closely the published value follows the sensor, not how good the model is;
+- ``open_loop_error_*``: the model alone over the same table, from a uniform start at the
+  first coolant reading, each piece between logging gaps on its own (what ``vtms-ecu
+  calibrate`` scores). The reference vehicle is a 2.0 l diesel, not these cars: these
+  differences show what calibration has to close, they are no target.
+
+With ``--quick`` one file per preset.
 """
 
 from __future__ import annotations
@@ -14,13 +23,14 @@ import os
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from vtms_ecu.benchmarking import Report
 from vtms_ecu.canio.dbc import load_database
 from vtms_ecu.recordings import read_recording, table_frames, write_log
-from vtms_ecu.vehicle import load_vehicle
+from vtms_ecu.vehicle import Vehicle, load_vehicle
 
 from .engine import replay
 
@@ -44,9 +54,12 @@ def run(quick: bool) -> Report:
             files = sorted((root / folder).glob("*.csv"))[: 1 if quick else None]
             log_s = cpu_s = 0.0
             errors: list[np.ndarray] = []
+            open_loop: list[np.ndarray] = []
             for path in files:
                 log = Path(tmp) / f"{path.stem}.blf"
-                write_log(log, table_frames(read_recording(path, preset, vehicle), db))
+                table = read_recording(path, preset, vehicle)
+                open_loop.extend(_open_loop_errors(table, path.stem, vehicle))
+                write_log(log, table_frames(table, db))
                 c0 = time.process_time()
                 result = replay([log], ServiceCore(db, vehicle))
                 cpu_s += time.process_time() - c0
@@ -66,4 +79,27 @@ def run(quick: bool) -> Report:
             report.figures[f"{name}_coolant_error_rms_K"] = round(
                 float(np.sqrt((err**2).mean())), 2
             )
+            ol = np.concatenate(open_loop)
+            report.figures[f"{name}_open_loop_error_mean_K"] = round(float(ol.mean()), 2)
+            report.figures[f"{name}_open_loop_error_rms_K"] = round(
+                float(np.sqrt((ol**2).mean())), 2
+            )
     return report
+
+
+def _open_loop_errors(table: Any, name: str, vehicle: Vehicle) -> list[np.ndarray]:
+    """Model minus measured engine-out coolant [K], the model run without the observer."""
+    from vtms_ecu.calibration.data import recording_from_frame, split_at_gaps
+    from vtms_ecu.model.network import Model, State
+    from vtms_ecu.model.params import ENGINE_OUTLET, NODES
+    from vtms_ecu.model.simulate import simulate
+
+    model = Model(vehicle.thermal)
+    out = []
+    for piece in split_at_gaps(recording_from_frame(table, name)):
+        result = simulate(model, piece.trace, vehicle.dt_s, State.uniform(piece.initial_K))
+        t = piece.trace.time_s
+        model_K = np.interp(t, result.time_s, result.node(NODES[ENGINE_OUTLET]))
+        err = model_K - piece.measured_K["coolant_engine_out_degC"]
+        out.append(err[np.isfinite(err)])
+    return out
