@@ -53,6 +53,11 @@ TRUTH: dict[str, float] = {
 HOSE_CELLS = 3
 HOSE_VOLUME_M3 = 0.15e-3  # outlet housing to the sensor boss
 HOSE_COUPLING_W_PER_K = 4.0  # per cell, through the housing metal to the outlet coolant
+# Per cell, to the under-hood air: 0.15 l in a 30 mm bore is 0.21 m of hose, 0.009 m2 of
+# outer surface per cell; through 5 mm of rubber (about 50 W/(m2 K)) and natural convection
+# plus radiation outside (12-15 W/(m2 K)) that is 0.09-0.13 W/K. It matters with the pump
+# stopped (the hybrid's engine-off phases), when the stagnant hose drifts towards ambient.
+HOSE_LOSS_W_PER_K = 0.1
 SENSOR_TAU_S = 1.0
 NOISE_K = 0.05
 QUANTUM_K = 0.1
@@ -114,7 +119,8 @@ def stop_start_route(repeats: int = 12) -> tuple[FloatArray, FloatArray]:
 
 
 def route(name: str) -> tuple[FloatArray, FloatArray]:
-    """Speed traces: 'nedc', 'wltc', 'stopstart', or several joined with '+' [s, km/h]."""
+    """Speed traces: 'nedc', 'wltc', 'stopstart', 'cruise[S]' (S seconds at 100 km/h),
+    'constant:KMH:S', or several joined with '+' [s, km/h]."""
     parts = []
     for part in name.split("+"):
         if part == "stopstart":
@@ -165,12 +171,12 @@ def run_plant(
     res = simulate(Model(params), trace, dt, State.uniform(amb_K))
     outlet = res.temps_K[:, ENGINE_OUTLET]
     mdot = res.channels["mdot_coolant_kg_s"]
-    # The hose: HOSE_CELLS mixed cells fed by the outlet at the pump flow; a little loss.
+    # The hose: HOSE_CELLS mixed cells fed by the outlet at the pump flow, losing a little heat.
     cells = np.full(HOSE_CELLS, amb_K)
     cell_c = (
         HOSE_VOLUME_M3 / HOSE_CELLS * params.coolant.density_kg_m3 * params.coolant.cp_J_per_kgK
     )
-    g_loss = 0.3  # W/K per cell to the under-hood air
+    g_loss = HOSE_LOSS_W_PER_K
     sensor = amb_K
     seen = np.empty(len(outlet))
     for k in range(len(outlet)):
@@ -216,8 +222,14 @@ def run_plant(
 
 
 # Calibration and validation routes of the proofs: cold starts that run into hot operation.
+# Validation lies outside the calibration's ambients on both sides: a summer trip with the
+# heater off and a cold NEDC at -7 degC (the regulation's low-temperature test) that never
+# leaves the warm-up. An effect the base parameters mimic on the calibration trips (heat
+# input, losses, heat transfer bent to match) then shows where the mimicry does not carry
+# over: the cabin heater at full demand, cold-oil friction for longer, the EGR heat of a
+# long part-load warm-up, the crankcase's convection at other speeds.
 CALIBRATION_ROUTES = (("nedc+wltc", 15.0), ("cruise900+stopstart", 5.0))
-VALIDATION_ROUTES = (("wltc+stopstart", 25.0),)
+VALIDATION_ROUTES = (("wltc+stopstart", 25.0), ("nedc", -7.0))
 
 
 Routes = Sequence[tuple[str, float]]
