@@ -288,6 +288,7 @@ def run_loop(
         if null_rmse < now:
             current, now = null, null_rmse
         n_eff = n_effective(setup, current, val, ch)
+        plain_now = _val_rmse(setup, current, val, ch)
         best: tuple[float, float, ft.Candidate, Effect] | None = None
         open_names = [n for n in names if not any(e.name == n for e in start.effects)]
         screened = screen(setup, cal, r0, start, open_names)
@@ -318,8 +319,12 @@ def run_loop(
             # The candidate nests the current model: a fit that does not lower the
             # calibration residual has not found the effect, whatever validation says.
             fits_better = cand_cal < ref_cal
+            # Nor may it make the plain validation RMSE worse by more than the minimum gain:
+            # the windowed score discounts a stretch, it must not hide a real loss.
+            plain = _val_rmse(setup, cand, val, ch)
             significant = (
                 fits_better
+                and plain <= plain_now + MIN_GAIN_K
                 and score < 0
                 and rmse <= now * (1 - MIN_GAIN)
                 and now - rmse >= MIN_GAIN_K
@@ -329,7 +334,7 @@ def run_loop(
                 "name": name,
                 "depends_on": list(EFFECTS[name].depends_on),
                 "screen_rmse_K": round(screened[name], 4),
-                "validation_rmse_K": round(_val_rmse(setup, cand, val, ch), 4),
+                "validation_rmse_K": round(plain, 4),
                 "validation_score_K": round(rmse, 4),
                 "reference_score_K": round(now, 4),
                 "calibration_rmse_K": round(cand_cal, 4),
