@@ -4,7 +4,7 @@ Each round screens every effect not yet in the model (a linearised score test), 
 the best few at their start values and re-fits each on the calibration data stage by stage
 (`refit`: warm-up, then thermostat, each stage's base parameters with all effects'
 parameters); the round's null model gets the same refit from the same start. Each is then
-scored on the validation data (`validation_score`: the median over 10-minute windows of the
+scored on the validation data (`validation_score`: the RMS over 10-minute windows of the
 RMSE, averaged over small jittered draws of the parameters) with an information criterion
 (BIC),
 
@@ -14,8 +14,8 @@ with n_eff the validation time over the residual's measured correlation time (at
 minute; successive samples of a slow temperature are not independent) and k the effect's
 parameter count. The best candidate is accepted only if its score is negative *and* it lowers
 the validation score by at least MIN_GAIN (relative) and MIN_GAIN_K (absolute, above the
-sensor noise), and its calibration RMSE is below both the null's and the start's: noise
-never earns an effect. The loop stops when no candidate is accepted.
+sensor noise), its calibration RMSE is below both the null's and the start's, and its plain
+validation RMSE does not rise by more than MIN_GAIN_K: noise never earns an effect. The loop stops when no candidate is accepted.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ SHORTLIST = 3  # candidates per round refitted in full after the linearised scre
 REFIT_WITH = ("heat_input_scale", "radiator_ua", "thermostat_offset_K")
 # The verdict's validation figure (`validation_score`) is the mean over this many draws of
 # the fitted parameters, each moved by a small random step (`JITTER`, the same draws for
-# every candidate), of the median RMSE over windows of SEGMENT_S.
+# every candidate), of the RMS over windows of SEGMENT_S of each window's RMSE.
 DRAWS = 12
 SEGMENT_S = 600.0
 # Step sizes: multipliers (relative), shifts in their units, effects' parameters (relative).
@@ -102,12 +102,15 @@ def jittered(cand: ft.Candidate, z: dict[str, float]) -> ft.Candidate:
 
 
 def segment_rmse(setup: ft.Setup, cand: ft.Candidate, val: Sequence[Recording], ch: str) -> float:
-    """Median over the validation's SEGMENT_S windows of each window's RMSE.
+    """RMS over the validation's SEGMENT_S windows of each window's RMSE.
 
+    Every window counts once whatever its sample rate, and a short last window not at all.
     Where the thermostat sits inside its hysteresis band for a long stretch (a stop-start
     phase when hot), the level it settles at depends on the opening's history: model and
-    plant may sit a kelvin or two apart there for a quarter hour, whatever the parameters.
-    The median lets up to half the windows be such stretches without deciding the verdict.
+    plant may sit a kelvin or two apart there for a quarter hour, whatever the parameters;
+    `validation_score` averages that over jittered parameter draws. (A median over the
+    windows would discount such stretches further, but also every effect that acts only in
+    part of the route: the hot-phase effects, and one of two effects in the data.)
     """
     out = []
     for p in ft.predict_all(setup, cand, val):
@@ -121,7 +124,7 @@ def segment_rmse(setup: ft.Setup, cand: ft.Candidate, val: Sequence[Recording], 
             x = e[(win == w) & np.isfinite(e)]
             if x.size * step >= 0.5 * SEGMENT_S:  # a short last window does not count
                 out.append(float(np.sqrt(np.mean(x * x))))
-    return float(np.median(out)) if out else _val_rmse(setup, cand, val, ch)
+    return float(np.sqrt(np.mean(np.square(out)))) if out else _val_rmse(setup, cand, val, ch)
 
 
 def validation_score(
