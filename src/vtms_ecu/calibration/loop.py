@@ -15,7 +15,8 @@ minute; successive samples of a slow temperature are not independent) and k the 
 parameter count. The best candidate is accepted only if its score is negative *and* it lowers
 the validation score by at least MIN_GAIN (relative) and MIN_GAIN_K (absolute, above the
 sensor noise), its calibration RMSE is below both the null's and the start's, and its plain
-validation RMSE does not rise by more than MIN_GAIN_K: noise never earns an effect. The loop stops when no candidate is accepted.
+validation RMSE does not rise by more than MIN_GAIN_K: noise never earns an effect. The loop
+stops when no candidate is accepted.
 """
 
 from __future__ import annotations
