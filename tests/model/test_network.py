@@ -239,12 +239,15 @@ def test_temperatures_stay_between_ambient_and_the_gas_temperature(
     state = State.uniform(start)
     inputs = Inputs(speed_rpm * RPM, bmep_bar * 1e5, vehicle_kmh / 3.6, ambient, running, None, fan)
     hottest = max(start, model.params.heat_input.gas_temperature_K)
+    # Round-off of up to 6000 propagator steps accumulates to ~1e-9 K at 300 K (a few 1e4
+    # ulp): 1e-6 K is above it and far below what a non-positive or unstable step gives (K).
+    tol_K = 1e-6
     for _ in range(max(1, round(600.0 / dt_s / 10))):
         state, _ = model.step(state, inputs, dt_s)
         t = state.temps_K
         assert np.all(np.isfinite(t))
-        assert t.min() >= ambient - 1e-9, "no node may fall below the coldest boundary"
-        assert t.max() <= hottest + 1e-9, "no node may exceed the hottest boundary"
+        assert t.min() >= ambient - tol_K, "no node may fall below the coldest boundary"
+        assert t.max() <= hottest + tol_K, "no node may exceed the hottest boundary"
 
 
 @settings(max_examples=25, deadline=None)
