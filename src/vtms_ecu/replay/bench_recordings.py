@@ -89,17 +89,16 @@ def run(quick: bool) -> Report:
 
 def _open_loop_errors(table: Any, name: str, vehicle: Vehicle) -> list[np.ndarray]:
     """Model minus measured engine-out coolant [K], the model run without the observer."""
+    from vtms_ecu.calibration import fit as ft
     from vtms_ecu.calibration.data import recording_from_frame, split_at_gaps
-    from vtms_ecu.model.network import Model, State
-    from vtms_ecu.model.params import ENGINE_OUTLET, NODES
-    from vtms_ecu.model.simulate import simulate
+    from vtms_ecu.model.network import Model
 
     model = Model(vehicle.thermal)
+    setup = ft.Setup(base=vehicle.thermal, dt_s=vehicle.dt_s)
     out = []
     for piece in split_at_gaps(recording_from_frame(table, name)):
-        result = simulate(model, piece.trace, vehicle.dt_s, State.uniform(piece.initial_K))
-        t = piece.trace.time_s
-        model_K = np.interp(t, result.time_s, result.node(NODES[ENGINE_OUTLET]))
-        err = model_K - piece.measured_K["coolant_engine_out_degC"]
+        # Calibration's own prediction (soaked start at the first reading) on the file's model.
+        pred = ft.predict(setup, ft.Candidate({}), piece, model)
+        err = pred.model_K["coolant_engine_out_degC"] - piece.measured_K["coolant_engine_out_degC"]
         out.append(err[np.isfinite(err)])
     return out
