@@ -42,6 +42,11 @@ def test_calibrate_writes_report_plots_and_a_loadable_vehicle_file(tmp_path, cap
         m = rep[part]["metrics"]["validation"]["coolant_engine_out_degC"]
         assert set(m) >= {"rmse_K", "mae_K", "max_abs_K"}
         assert rep[part]["parameters"]["heat_input_scale"] > 0
+        # One recording per role: its own figures are the role's pooled ones.
+        per = rep[part]["per_recording"]
+        assert set(per) == {"calibration", "validation"}
+        assert list(per["validation"]) == [val.stem]
+        assert per["validation"][val.stem]["coolant_engine_out_degC"] == m
     assert {t["name"] for t in rep["effects_tested"]} == {"sensor_lag", "cabin_heater"}
     for png in ("measured_vs_model.png", "residual_vs_suspects.png"):
         assert (out / png).stat().st_size > 1000

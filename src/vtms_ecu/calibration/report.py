@@ -40,6 +40,23 @@ def role_metrics(
     return out, preds
 
 
+def per_recording(preds: dict[str, list[ft.Prediction]]) -> dict[str, dict[str, Any]]:
+    """Metrics per data set role, recording and channel: which trips a calibration serves.
+
+    The role's pooled figures weigh long trips more; an engineer comparing trips (a heater
+    on, a different day) needs each one's own.
+    """
+    out: dict[str, dict[str, Any]] = {}
+    for role, ps in preds.items():
+        out[role] = {}
+        for p in ps:
+            name = p.recording.name
+            while name in out[role]:  # pieces of one recording cut at logging gaps
+                name += "'"
+            out[role][name] = ft.metrics([p], sorted(p.model_K))
+    return out
+
+
 def warm_up_times(preds: Sequence[ft.Prediction]) -> list[dict[str, Any]]:
     """Time to reach 80 degC at the engine outlet, measured and model, per recording.
 
@@ -77,7 +94,11 @@ def build_report(
     report: dict[str, Any] = {
         "channels": list(setup.channels),
         "datasets": {"calibration": [r.name for r in cal], "validation": [r.name for r in val]},
-        "uncalibrated": {"metrics": file_m, "warm_up_80C": warm_up_times(file_p["validation"])},
+        "uncalibrated": {
+            "metrics": file_m,
+            "per_recording": per_recording(file_p),
+            "warm_up_80C": warm_up_times(file_p["validation"]),
+        },
         "baseline": {
             "parameters": lr.baseline.values,
             "uncertainty": lr.baseline_stages[-1].uncertainty,
@@ -89,6 +110,7 @@ def build_report(
                 )
             ],
             "metrics": base_m,
+            "per_recording": per_recording(base_p),
             "warm_up_80C": warm_up_times(base_p["validation"]),
         },
         "final": {
@@ -98,6 +120,7 @@ def build_report(
             },
             "uncertainty": final_fit.uncertainty if final_fit else {},
             "metrics": fin_m,
+            "per_recording": per_recording(fin_p),
             "warm_up_80C": warm_up_times(fin_p["validation"]),
         },
         "suspects": [s.as_dict() for s in lr.suspects[:15]],
@@ -139,6 +162,17 @@ def write_markdown(path: Path, rep: dict[str, Any]) -> None:
             cells = [f"{x.get('rmse_K', float('nan')):.2f} / {x.get('max_abs_K', float('nan')):.2f}"
                      for x in (u, m, f)]  # fmt: skip
             lines.append(f"| {role} | {ch} | {' | '.join(cells)} |")
+    lines += ["", "Per recording, RMSE / max |error| in K:", "",
+              "| role | recording | channel | file | baseline | final |",
+              "|---|---|---|---|---|---|"]  # fmt: skip
+    for role in ("calibration", "validation"):
+        for rec, chans in rep["baseline"].get("per_recording", {}).get(role, {}).items():
+            for ch in chans:
+                row = [rep[part]["per_recording"][role].get(rec, {}).get(ch, {})
+                       for part in ("uncalibrated", "baseline", "final")]  # fmt: skip
+                cells = [f"{_num(x.get('rmse_K'), '.2f')} / {_num(x.get('max_abs_K'), '.2f')}"
+                         for x in row]  # fmt: skip
+                lines.append(f"| {role} | {rec} | {ch} | {' | '.join(cells)} |")
     lines += ["", "Time to 80 °C on validation (measured / model, s):", ""]
     for part in ("uncalibrated", "final"):
         items = [f"{w['recording']} {_num(w['measured_s'], '.0f')}/{_num(w['model_s'], '.0f')}"
