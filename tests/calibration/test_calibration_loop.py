@@ -122,3 +122,23 @@ def test_the_verdict_does_not_move_with_noise_far_below_the_sensors(vehicle, sen
     assert [e.name for e in again.added] == [e.name for e in lr.added] == ["sensor_lag"]
     # The fitted size within 10 %: the warm-up's residual, which sizes the lag, is smooth.
     assert again.added[0].values[0] == pytest.approx(lr.added[0].values[0], rel=0.1)
+
+
+@pytest.mark.slow
+def test_a_hot_phase_effect_is_sized_from_a_grid_not_from_its_start(vehicle, no_effect):
+    # A wider thermostat hysteresis acts only once the thermostat works. From the library's
+    # 0.5 K start a local refit does not move it (the hot phase's cost is rough on that
+    # scale, see loop.refit); the coarse grid of sizes before the refit finds it.
+    setup = plant_setup(vehicle, DT_S)
+    effect = plant.PLANT_EFFECTS["thermostat_hysteresis"]
+    cal, val = plant.plant_datasets(vehicle, [effect], 0, CAL, VAL)
+    lr = run_loop(setup, cal, val, max_rounds=1)
+    base, final = _val_rmse(vehicle, lr.baseline, val), _val_rmse(vehicle, lr.final, val)
+    extra = lr.added[0].values[0] if lr.added else None
+    print(f"thermostat hysteresis: validation {base:.3f} -> {final:.3f} K (no-effect "
+          f"{no_effect[2]:.3f} K), fitted {extra} K (plant {effect.values[0]} K)")  # fmt: skip
+    assert lr.added and lr.added[0].name == "thermostat_hysteresis"
+    assert final <= 0.5 * base or final <= no_effect[2] + 0.3  # issue 7's criterion
+    # The plant's cooling curve lies 4 K lower; the base thermostat offset trades against
+    # part of it. Far from the 0.5 K start either way.
+    assert extra is not None and 2.0 <= extra <= 8.0

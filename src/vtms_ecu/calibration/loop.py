@@ -149,6 +149,47 @@ def cal_rmse(setup: ft.Setup, plan: ft.Plan, cand: ft.Candidate) -> float:
 
 # Stages of a candidate's refit: the hot stage is left out (see `refit`).
 REFIT_STAGES = ("warmup", "thermostat")
+# Sizes of a candidate tried before its refit (`profile_start`): fractions of each
+# parameter's range, log-spaced over what the library's effects span in practice, and the
+# optimiser's iterations per size.
+PROFILE_FRACTIONS = (1 / 32, 1 / 16, 1 / 8, 1 / 4, 1 / 2)
+PROFILE_NFEV = 5
+
+
+def profile_start(
+    setup: ft.Setup,
+    cal: Sequence[Recording],
+    current: ft.Candidate,
+    new: Sequence[Effect],
+) -> ft.Candidate:
+    """The current model with `new` added at its best size on a coarse grid (a profile).
+
+    At each size (the effects' start, then PROFILE_FRACTIONS of their parameters' ranges)
+    the base parameters an effect trades against most (REFIT_WITH) are re-fitted over the
+    whole calibration with the effects held; the size with the lowest calibration RMSE wins.
+    A local refit from the start size alone stalls where the cost is rough: on the
+    reference plant a wider thermostat hysteresis (4 K) refitted from the library's 0.5 K
+    start stayed there (it moves the hot phase less than the band's own path dependence);
+    from this grid it starts at 5 K and validates at half the error. The grid costs about
+    PROFILE_NFEV Jacobians per size.
+    """
+    plan = ft.make_plan(setup, cal, "all")
+    core = [n for n in REFIT_WITH if n in cp.BY_NAME]
+    sizes: list[tuple[Effect, ...]] = [tuple(new)]
+    for f in PROFILE_FRACTIONS:
+        sizes.append(tuple(
+            type(e)(tuple(p.lo + f * (p.hi - p.lo) for p in e.parameters)) for e in new
+        ))  # fmt: skip
+    best: tuple[float, ft.Candidate] | None = None
+    for added in sizes:
+        effects = (*current.effects, *added)
+        r = ft.fit(setup, cal, "all", core, current.values, effects, False, 1, PROFILE_NFEV)
+        cand = ft.Candidate({k: v for k, v in r.values.items() if k in cp.BY_NAME}, effects)
+        rmse = cal_rmse(setup, plan, cand)
+        if best is None or rmse < best[0]:
+            best = (rmse, cand)
+    assert best is not None
+    return best[1]
 
 
 def refit(
@@ -169,14 +210,27 @@ def refit(
     change of 1e-6 moves the outlet by 0.05 K, 1e-4 by 1 K) that its local slope is noise
     and a fit there finds lucky spots that do not validate. The warm-up's residual is
     smooth; the thermostat stage moves the opening curves as a whole. The hot stage's
-    parameters stay as the baseline fitted them.
+    parameters stay as the baseline fitted them. The refit starts from the best point of
+    `profile_start`'s coarse grid of the new effects' sizes, and returns whichever of its
+    start and its stages' results fits the whole calibration best: a stage fits its own
+    part of the data and may trade the rest away (a warm-up refit of the heat input that
+    puts EGR heat back into heat_input_scale and spoils the hot phase).
     """
+    if new:
+        current = profile_start(setup, cal, current, new)
+        new = ()
     values = dict(current.values)
     effects = (*current.effects, *new)
+    plan = ft.make_plan(setup, cal, "all")
+    best = (cal_rmse(setup, plan, current), current)
     for stage in REFIT_STAGES:
         r = ft.fit(setup, cal, stage, ft.stage_names(stage), values, effects, True, 1, max_nfev)
         values, effects = ft.split_values(r.values, effects)
-    return ft.Candidate(values, effects)
+        cand = ft.Candidate(values, effects)
+        rmse = cal_rmse(setup, plan, cand)
+        if rmse < best[0]:
+            best = (rmse, cand)
+    return best[1]
 
 
 def screen(
