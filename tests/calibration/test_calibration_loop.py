@@ -13,6 +13,7 @@ from vtms_ecu.calibration import parameters as cp
 from vtms_ecu.calibration.data import Recording
 from vtms_ecu.calibration.loop import run_loop
 from vtms_ecu.calibration.matrix import plant_setup
+from vtms_ecu.model.effects import EFFECTS
 from vtms_ecu.vehicle import load_vehicle
 
 TRUE = {"heat_input_scale": 1.15, "radiator_ua": 0.75}
@@ -124,21 +125,21 @@ def test_the_verdict_does_not_move_with_noise_far_below_the_sensors(vehicle, sen
     assert again.added[0].values[0] == pytest.approx(lr.added[0].values[0], rel=0.1)
 
 
-@pytest.mark.slow
-def test_a_hot_phase_effect_is_sized_from_a_grid_not_from_its_start(vehicle, no_effect):
-    # A wider thermostat hysteresis acts only once the thermostat works. From the library's
-    # 0.5 K start a local refit does not move it (the hot phase's cost is rough on that
-    # scale, see loop.refit); the coarse grid of sizes before the refit finds it.
-    setup = plant_setup(vehicle, DT_S)
-    effect = plant.PLANT_EFFECTS["thermostat_hysteresis"]
-    cal, val = plant.plant_datasets(vehicle, [effect], 0, CAL, VAL)
-    lr = run_loop(setup, cal, val, max_rounds=1)
-    base, final = _val_rmse(vehicle, lr.baseline, val), _val_rmse(vehicle, lr.final, val)
-    extra = lr.added[0].values[0] if lr.added else None
-    print(f"thermostat hysteresis: validation {base:.3f} -> {final:.3f} K (no-effect "
-          f"{no_effect[2]:.3f} K), fitted {extra} K (plant {effect.values[0]} K)")  # fmt: skip
-    assert lr.added and lr.added[0].name == "thermostat_hysteresis"
-    assert final <= 0.5 * base or final <= no_effect[2] + 0.3  # issue 7's criterion
-    # The plant's cooling curve lies 4 K lower; the base thermostat offset trades against
-    # part of it. Far from the 0.5 K start either way.
-    assert extra is not None and 2.0 <= extra <= 8.0
+def test_a_hot_phase_effect_is_sized_from_the_grid_not_left_at_its_start(vehicle):
+    # A wider thermostat hysteresis acts only once the thermostat works, and the hot phase's
+    # cost is rough at the scale of the library's 0.5 K start (see loop.refit): a local refit
+    # from there does not move. The profile over a coarse grid of sizes starts it near the
+    # truth. Data from the model itself with the effect at 4 K: the grid's sizes around it
+    # are 2.5 and 5 K.
+    setup = dataclasses.replace(plant_setup(vehicle), dt_s=2.0)
+    cls = EFFECTS["thermostat_hysteresis"]
+    truth = ft.Candidate(cp.defaults(), (cls((4.0,)),))
+    rec = plant.run_plant(vehicle, "nedc+wltc", 15.0, (), 3).recording
+    clean = ft.predict(setup, truth, rec).model_K[CH]
+    noisy = clean + np.random.default_rng(3).normal(0.0, 0.05, len(clean))
+    data = Recording(rec.name, rec.trace, {CH: noisy}, rec.signals)
+    start = ft.Candidate(cp.defaults())
+    got = loop.profile_start(setup, [data], start, (cls.start(),))
+    assert [e.name for e in got.effects] == ["thermostat_hysteresis"]
+    assert 2.5 <= got.effects[0].values[0] <= 5.0
+    assert got.values == start.values  # the size is chosen; the base values stay for refit

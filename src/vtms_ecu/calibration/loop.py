@@ -166,7 +166,10 @@ def profile_start(
 
     At each size (the effects' start, then PROFILE_FRACTIONS of their parameters' ranges)
     the base parameters an effect trades against most (REFIT_WITH) are re-fitted over the
-    whole calibration with the effects held; the size with the lowest calibration RMSE wins.
+    whole calibration with the effects held; the size with the lowest calibration RMSE wins,
+    returned with the current base values (the profile's quick whole-route fit of the
+    radiator may land on a spot of the rough hot phase that does not validate; `refit`
+    then fits stage by stage from the current values).
     A local refit from the start size alone stalls where the cost is rough: on the
     reference plant a wider thermostat hysteresis (4 K) refitted from the library's 0.5 K
     start stayed there (it moves the hot phase less than the band's own path dependence);
@@ -189,7 +192,7 @@ def profile_start(
         if best is None or rmse < best[0]:
             best = (rmse, cand)
     assert best is not None
-    return best[1]
+    return ft.Candidate(dict(current.values), best[1].effects)
 
 
 def refit(
