@@ -1,12 +1,12 @@
 """The calibration loop: calibrate, analyse the residual, try the effect library, repeat.
 
 Each round screens every effect not yet in the model (a linearised score test), then adds
-the best few at their start values and re-fits each on the calibration data stage by stage
-(`refit`: warm-up, then thermostat, each stage's base parameters with all effects'
-parameters); the round's null model gets the same refit from the same start. Each is then
-scored on the validation data (`validation_score`: the RMS over 10-minute windows of the
-RMSE, averaged over small jittered draws of the parameters) with an information criterion
-(BIC),
+the best few, each at the best size of a coarse grid (`profile_start`), and re-fits each
+on the calibration data stage by stage (`refit`: warm-up, then thermostat, each stage's
+base parameters with all effects' parameters); the round's null model gets the same refit
+from the same start. Each is then scored on the validation data (`validation_score`: the
+RMS over 10-minute windows of the RMSE, averaged over small jittered draws of the
+parameters) with an information criterion (BIC),
 
     score = n_eff * ln(s_new^2 / s_now^2) + k * ln(n_eff),
 
@@ -161,6 +161,7 @@ def profile_start(
     cal: Sequence[Recording],
     current: ft.Candidate,
     new: Sequence[Effect],
+    plan: ft.Plan | None = None,
 ) -> ft.Candidate:
     """The current model with `new` added at its best size on a coarse grid (a profile).
 
@@ -170,29 +171,30 @@ def profile_start(
     returned with the current base values (the profile's quick whole-route fit of the
     radiator may land on a spot of the rough hot phase that does not validate; `refit`
     then fits stage by stage from the current values).
+
     A local refit from the start size alone stalls where the cost is rough: on the
     reference plant a wider thermostat hysteresis (4 K) refitted from the library's 0.5 K
     start stayed there (it moves the hot phase less than the band's own path dependence);
-    from this grid it starts at 5 K and validates at half the error. The grid costs about
-    PROFILE_NFEV Jacobians per size.
+    from this grid it starts at 5 K and validates at 0.48 K against 1.39 K. The grid costs
+    about PROFILE_NFEV Jacobians per size.
     """
-    plan = ft.make_plan(setup, cal, "all")
+    plan = plan if plan is not None else ft.make_plan(setup, cal, "all")
     core = [n for n in REFIT_WITH if n in cp.BY_NAME]
     sizes: list[tuple[Effect, ...]] = [tuple(new)]
     for f in PROFILE_FRACTIONS:
         sizes.append(tuple(
             type(e)(tuple(p.lo + f * (p.hi - p.lo) for p in e.parameters)) for e in new
         ))  # fmt: skip
-    best: tuple[float, ft.Candidate] | None = None
+    best: tuple[float, tuple[Effect, ...]] | None = None
     for added in sizes:
         effects = (*current.effects, *added)
         r = ft.fit(setup, cal, "all", core, current.values, effects, False, 1, PROFILE_NFEV)
         cand = ft.Candidate({k: v for k, v in r.values.items() if k in cp.BY_NAME}, effects)
         rmse = cal_rmse(setup, plan, cand)
         if best is None or rmse < best[0]:
-            best = (rmse, cand)
+            best = (rmse, effects)
     assert best is not None
-    return ft.Candidate(dict(current.values), best[1].effects)
+    return ft.Candidate(dict(current.values), best[1])
 
 
 def refit(
@@ -219,12 +221,10 @@ def refit(
     part of the data and may trade the rest away (a warm-up refit of the heat input that
     puts EGR heat back into heat_input_scale and spoils the hot phase).
     """
-    if new:
-        current = profile_start(setup, cal, current, new)
-        new = ()
-    values = dict(current.values)
-    effects = (*current.effects, *new)
     plan = ft.make_plan(setup, cal, "all")
+    if new:
+        current = profile_start(setup, cal, current, new, plan)
+    values, effects = dict(current.values), current.effects
     best = (cal_rmse(setup, plan, current), current)
     for stage in REFIT_STAGES:
         r = ft.fit(setup, cal, stage, ft.stage_names(stage), values, effects, True, 1, max_nfev)

@@ -51,7 +51,7 @@ def per_recording(preds: dict[str, list[ft.Prediction]]) -> dict[str, dict[str, 
         out[role] = {}
         for p in ps:
             name = p.recording.name
-            while name in out[role]:  # pieces of one recording cut at logging gaps
+            while name in out[role]:  # two files of one stem from different folders
                 name += "'"
             out[role][name] = ft.metrics([p], sorted(p.model_K))
     return out
@@ -166,7 +166,7 @@ def write_markdown(path: Path, rep: dict[str, Any]) -> None:
               "| role | recording | channel | file | baseline | final |",
               "|---|---|---|---|---|---|"]  # fmt: skip
     for role in ("calibration", "validation"):
-        for rec, chans in rep["baseline"].get("per_recording", {}).get(role, {}).items():
+        for rec, chans in rep["baseline"]["per_recording"][role].items():
             for ch in chans:
                 row = [rep[part]["per_recording"][role].get(rec, {}).get(ch, {})
                        for part in ("uncalibrated", "baseline", "final")]  # fmt: skip
