@@ -143,3 +143,26 @@ def test_a_hot_phase_effect_is_sized_from_the_grid_not_left_at_its_start(vehicle
     assert [e.name for e in got.effects] == ["thermostat_hysteresis"]
     assert 2.5 <= got.effects[0].values[0] <= 5.0
     assert got.values == start.values  # the size is chosen; the base values stay for refit
+
+
+def test_the_validation_probe_points_at_the_effect_in_the_validation_data(vehicle):
+    # The probe runs each candidate at each grid size on the validation data, nothing
+    # refitted. Data from the model itself with hot air recirculating at 15 K (a grid size:
+    # a quarter of its 0-60 K range) on a hot stop-start route: that candidate at that size
+    # reproduces the data to the sensor noise; every other effect leaves the residual.
+    setup = dataclasses.replace(plant_setup(vehicle), dt_s=2.0)
+    cls = EFFECTS["air_recirculation"]
+    truth = ft.Candidate(cp.defaults(), (cls((15.0,)),))
+    rec = plant.run_plant(vehicle, "wltc+stopstart", 25.0, (), 5).recording
+    clean = ft.predict(setup, truth, rec).model_K[CH]
+    noisy = clean + np.random.default_rng(5).normal(0.0, 0.05, len(clean))
+    data = Recording(rec.name, rec.trace, {CH: noisy}, rec.signals)
+    start = ft.Candidate(cp.defaults())
+    without = loop._val_rmse(setup, start, [data], CH)
+    probed = loop.validation_probe(setup, start, list(EFFECTS), [data], CH)
+    print({k: round(v, 3) for k, v in probed.items()}, f"without: {without:.3f} K")
+    assert without > 0.5  # the effect matters on this route
+    assert min(probed, key=lambda n: probed[n]) == "air_recirculation"
+    # Sensor noise 0.05 K; the grid size is the truth, so only the noise is left.
+    assert probed["air_recirculation"] <= 0.1
+    assert sorted(probed.values())[1] > 0.2

@@ -1,12 +1,13 @@
 """The calibration loop: calibrate, analyse the residual, try the effect library, repeat.
 
-Each round screens every effect not yet in the model (a linearised score test), then adds
-the best few, each at the best size of a coarse grid (`profile_start`), and re-fits each
-on the calibration data stage by stage (`refit`: warm-up, then thermostat, each stage's
-base parameters with all effects' parameters); the round's null model gets the same refit
-from the same start. Each is then scored on the validation data (`validation_score`: the
-RMS over 10-minute windows of the RMSE, averaged over small jittered draws of the
-parameters) with an information criterion (BIC),
+Each round screens every effect not yet in the model (a linearised score test on the
+calibration data, and a look at the validation data over a coarse grid of sizes for what the
+base parameters can mimic there), then adds the best few, each at the best size of a coarse
+grid (`profile_start`), and re-fits each on the calibration data stage by stage (`refit`:
+warm-up, then thermostat, each stage's base parameters with all effects' parameters); the
+round's null model gets the same refit from the same start. Each is then scored on the
+validation data (`validation_score`: the RMS over 10-minute windows of the RMSE, averaged
+over small jittered draws of the parameters) with an information criterion (BIC),
 
     score = n_eff * ln(s_new^2 / s_now^2) + k * ln(n_eff),
 
@@ -69,6 +70,10 @@ class LoopResult:
     support: dict[str, float]
     tested: list[dict[str, object]] = field(default_factory=list)
     added: list[Effect] = field(default_factory=list)
+
+
+def _round(x: float | None) -> float | None:
+    return round(x, 4) if x is not None and math.isfinite(x) else None
 
 
 def _val_rmse(setup: ft.Setup, cand: ft.Candidate, val: Sequence[Recording], ch: str) -> float:
@@ -156,6 +161,43 @@ PROFILE_FRACTIONS = (1 / 32, 1 / 16, 1 / 8, 1 / 4, 1 / 2)
 PROFILE_NFEV = 5
 
 
+def grid_sizes(new: Sequence[Effect]) -> list[tuple[Effect, ...]]:
+    """The coarse grid of sizes: the effects' start, then PROFILE_FRACTIONS of their ranges."""
+    sizes: list[tuple[Effect, ...]] = [tuple(new)]
+    for f in PROFILE_FRACTIONS:
+        sizes.append(tuple(
+            type(e)(tuple(p.lo + f * (p.hi - p.lo) for p in e.parameters)) for e in new
+        ))  # fmt: skip
+    return sizes
+
+
+def validation_probe(
+    setup: ft.Setup,
+    current: ft.Candidate,
+    names: Sequence[str],
+    val: Sequence[Recording],
+    ch: str,
+) -> dict[str, float]:
+    """Per candidate: the lowest plain validation RMSE over its grid sizes, nothing refitted.
+
+    The screening's second look, from the validation side. An effect that the base
+    parameters mimic on the calibration trips (the baseline has bent them to it) shows
+    next to no calibration gain, linearised or not, but its pattern differs where the
+    validation trips differ (another ambient, more crawling when hot). Costs one validation
+    run per grid size; the full refit and the validation score still decide.
+    """
+    out = {}
+    for name in names:
+        best = math.inf
+        for added in grid_sizes((EFFECTS[name].start(),)):
+            cand = ft.Candidate(current.values, (*current.effects, *added))
+            rmse = _val_rmse(setup, cand, val, ch)
+            if math.isfinite(rmse):
+                best = min(best, rmse)
+        out[name] = best
+    return out
+
+
 def profile_start(
     setup: ft.Setup,
     cal: Sequence[Recording],
@@ -180,13 +222,8 @@ def profile_start(
     """
     plan = plan if plan is not None else ft.make_plan(setup, cal, "all")
     core = [n for n in REFIT_WITH if n in cp.BY_NAME]
-    sizes: list[tuple[Effect, ...]] = [tuple(new)]
-    for f in PROFILE_FRACTIONS:
-        sizes.append(tuple(
-            type(e)(tuple(p.lo + f * (p.hi - p.lo) for p in e.parameters)) for e in new
-        ))  # fmt: skip
     best: tuple[float, tuple[Effect, ...]] | None = None
-    for added in sizes:
+    for added in grid_sizes(new):
         effects = (*current.effects, *added)
         r = ft.fit(setup, cal, "all", core, current.values, effects, False, 1, PROFILE_NFEV)
         cand = ft.Candidate({k: v for k, v in r.values.items() if k in cp.BY_NAME}, effects)
@@ -360,11 +397,24 @@ def run_loop(
         # calibration gain but a large validation one: no threshold on the screening.)
         shortlist = [n for n, v in screened.items() if math.isfinite(v) and v < r0.rmse_K]
         shortlist = shortlist[:SHORTLIST]
+        # One more from the validation side (`validation_probe`), if the validation data
+        # point at it by at least the minimum gain at one of its grid sizes.
+        probed = validation_probe(
+            setup, start, [n for n in screened if n not in shortlist], val, ch
+        )
+        if probed:
+            pick = min(probed, key=lambda n: probed[n])
+            gain = plain_now - probed[pick]
+            if gain >= MIN_GAIN * plain_now and gain >= MIN_GAIN_K:
+                shortlist.append(pick)
+                say(f"round {rnd}: {pick:22s} shortlisted by the validation probe "
+                    f"({plain_now:.3f} -> {probed[pick]:.3f} K)")  # fmt: skip
         for name in names:
             if name in screened and name not in shortlist:
                 out.tested.append({
                     "round": rnd, "name": name, "depends_on": list(EFFECTS[name].depends_on),
-                    "screen_rmse_K": round(screened[name], 4), "validation_rmse_K": None,
+                    "screen_rmse_K": round(screened[name], 4),
+                    "probe_rmse_K": _round(probed.get(name)), "validation_rmse_K": None,
                     "score": None, "significant": False, "accepted": False,
                 })  # fmt: skip
         for name in shortlist:
@@ -395,6 +445,7 @@ def run_loop(
                 "name": name,
                 "depends_on": list(EFFECTS[name].depends_on),
                 "screen_rmse_K": round(screened[name], 4),
+                "probe_rmse_K": _round(probed.get(name)),
                 "validation_rmse_K": round(plain, 4),
                 "validation_score_K": round(rmse, 4),
                 "reference_score_K": round(now, 4),

@@ -191,10 +191,12 @@ def write_markdown(path: Path, rep: dict[str, Any]) -> None:
         lines.append(f"| {s['signal']} | {s['correlation']:+.2f} | "
                      f"{s['heat_flow_correlation']:+.2f} |")  # fmt: skip
     lines += ["", "## Effects tested", "",
-              "| round | effect | screened cal. RMSE [K] | validation RMSE [K] | score "
-              "| accepted |", "|---|---|---|---|---|---|"]  # fmt: skip
+              "| round | effect | screened cal. RMSE [K] | probed val. RMSE [K] "
+              "| validation RMSE [K] | score | accepted |",
+              "|---|---|---|---|---|---|---|"]  # fmt: skip
     for t in rep["effects_tested"]:
         lines.append(f"| {t['round']} | {t['name']} | {_num(t.get('screen_rmse_K'))} | "
+                     f"{_num(t.get('probe_rmse_K'))} | "
                      f"{_num(t['validation_rmse_K'])} | {_num(t['score'], '+.1f')} | "
                      f"{'yes' if t['accepted'] else ''} |")  # fmt: skip
     lines += ["", "## Effects added", ""]
