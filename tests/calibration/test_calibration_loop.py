@@ -88,6 +88,16 @@ def _val_rmse(vehicle, cand, val):
     return ft.metrics(ft.predict_all(setup, cand, val), [CH])[CH]["rmse_K"]
 
 
+def _model_data(vehicle, effect, route, ambient_degC, seed):
+    """The model itself (file defaults + `effect`, dt 2 s) on a plant route's inputs, with
+    the sensor's 0.05 K noise: data whose only difference from the file is that effect."""
+    setup = dataclasses.replace(plant_setup(vehicle), dt_s=2.0)
+    rec = plant.run_plant(vehicle, route, ambient_degC, (), seed).recording
+    clean = ft.predict(setup, ft.Candidate(cp.defaults(), (effect,)), rec).model_K[CH]
+    noisy = clean + np.random.default_rng(seed).normal(0.0, 0.05, len(clean))
+    return setup, Recording(rec.name, rec.trace, {CH: noisy}, rec.signals)
+
+
 @pytest.mark.slow
 def test_sensor_lag_in_the_plant_is_named_first_and_fixes_the_residual(
     vehicle, no_effect, sensor_lag
@@ -131,13 +141,8 @@ def test_a_hot_phase_effect_is_sized_from_the_grid_not_left_at_its_start(vehicle
     # from there does not move. The profile over a coarse grid of sizes starts it near the
     # truth. Data from the model itself with the effect at 4 K: the grid's sizes around it
     # are 2.5 and 5 K.
-    setup = dataclasses.replace(plant_setup(vehicle), dt_s=2.0)
     cls = EFFECTS["thermostat_hysteresis"]
-    truth = ft.Candidate(cp.defaults(), (cls((4.0,)),))
-    rec = plant.run_plant(vehicle, "nedc+wltc", 15.0, (), 3).recording
-    clean = ft.predict(setup, truth, rec).model_K[CH]
-    noisy = clean + np.random.default_rng(3).normal(0.0, 0.05, len(clean))
-    data = Recording(rec.name, rec.trace, {CH: noisy}, rec.signals)
+    setup, data = _model_data(vehicle, cls((4.0,)), "nedc+wltc", 15.0, 3)
     start = ft.Candidate(cp.defaults())
     got = loop.profile_start(setup, [data], start, (cls.start(),))
     assert [e.name for e in got.effects] == ["thermostat_hysteresis"]
@@ -150,13 +155,8 @@ def test_the_validation_probe_points_at_the_effect_in_the_validation_data(vehicl
     # refitted. Data from the model itself with hot air recirculating at 15 K (a grid size:
     # a quarter of its 0-60 K range) on a hot stop-start route: that candidate at that size
     # reproduces the data to the sensor noise; every other effect leaves the residual.
-    setup = dataclasses.replace(plant_setup(vehicle), dt_s=2.0)
     cls = EFFECTS["air_recirculation"]
-    truth = ft.Candidate(cp.defaults(), (cls((15.0,)),))
-    rec = plant.run_plant(vehicle, "wltc+stopstart", 25.0, (), 5).recording
-    clean = ft.predict(setup, truth, rec).model_K[CH]
-    noisy = clean + np.random.default_rng(5).normal(0.0, 0.05, len(clean))
-    data = Recording(rec.name, rec.trace, {CH: noisy}, rec.signals)
+    setup, data = _model_data(vehicle, cls((15.0,)), "wltc+stopstart", 25.0, 5)
     start = ft.Candidate(cp.defaults())
     without = loop._val_rmse(setup, start, [data], CH)
     probed = loop.validation_probe(setup, start, list(EFFECTS), [data], CH)
@@ -165,4 +165,5 @@ def test_the_validation_probe_points_at_the_effect_in_the_validation_data(vehicl
     assert min(probed, key=lambda n: probed[n]) == "air_recirculation"
     # Sensor noise 0.05 K; the grid size is the truth, so only the noise is left.
     assert probed["air_recirculation"] <= 0.1
+    # The runner-up stays well off (0.48 K measured): four times the noise, as a margin.
     assert sorted(probed.values())[1] > 0.2
