@@ -10,6 +10,7 @@ pass over all parameters gives the uncertainties and correlations from its Jacob
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Callable, Mapping, Sequence
@@ -20,6 +21,7 @@ from scipy.optimize import least_squares
 
 from vtms_ecu.calibration import parameters as cp
 from vtms_ecu.calibration.data import CHANNELS, Recording
+from vtms_ecu.calibration.parallel import run_many
 from vtms_ecu.model.effects import Effect, with_effects
 from vtms_ecu.model.linalg import FloatArray
 from vtms_ecu.model.network import Model, State
@@ -205,6 +207,36 @@ def plan_residuals(setup: Setup, plan: Plan, cand: Candidate) -> FloatArray:
     return np.concatenate(res) if res else np.zeros(0)
 
 
+@dataclass(frozen=True)
+class Residuals:
+    """Residuals on a stage's grid as a function of the fitted vector (picklable: the
+    Jacobian's columns run in worker processes, `calibration.parallel`)."""
+
+    setup: Setup
+    plan: Plan
+    names: tuple[str, ...]
+    n_core: int
+    fixed: Mapping[str, float]
+    fixed_effects: tuple[Effect, ...]
+    fitted_effects: tuple[tuple[type[Effect], int, int], ...]
+    prior_weight: float
+
+    def __call__(self, x: FloatArray) -> FloatArray:
+        n_core = self.n_core
+        values = dict(self.fixed)
+        values.update(zip(self.names[:n_core], x[:n_core].tolist(), strict=True))
+        effects = list(self.fixed_effects)
+        for et, i, k in self.fitted_effects:
+            effects.append(et(tuple(float(v) for v in x[i : i + k])))
+        out = plan_residuals(self.setup, self.plan, Candidate(values, tuple(effects)))
+        prior = self.prior_weight * _prior(x[:n_core], self.names[:n_core])
+        return np.concatenate([out, prior])
+
+
+def _call(fn: Residuals, x: FloatArray) -> FloatArray:
+    return fn(x)
+
+
 def _residual_fn(
     setup: Setup,
     recs: Sequence[Recording],
@@ -213,28 +245,26 @@ def _residual_fn(
     fixed: Mapping[str, float],
     fixed_effects: Sequence[Effect],
     fitted_effects: Sequence[tuple[type[Effect], int, int]],
-) -> tuple[Callable[[FloatArray], FloatArray], int, list[int]]:
+) -> tuple[Residuals, int]:
     """Residuals on the stage's grid as a function of the fitted vector; also its size."""
     plan = make_plan(setup, recs, stage)
     n_res = int(sum(int(m.sum()) for *_, masks, _ in plan for m in masks.values()))
     n_core = len(names) - sum(k for _, _, k in fitted_effects)
-    counter = [0]
-
-    def fn(x: FloatArray) -> FloatArray:
-        counter[0] += 1
-        values = dict(fixed)
-        values.update(zip(names[:n_core], x[:n_core].tolist(), strict=True))
-        effects = list(fixed_effects)
-        for et, i, k in fitted_effects:
-            effects.append(et(tuple(float(v) for v in x[i : i + k])))
-        out = plan_residuals(setup, plan, Candidate(values, tuple(effects)))
-        return np.concatenate([out, prior_weight * _prior(x[:n_core], names[:n_core])])
-
     # A weak prior keeps the vehicle file's values unless the data say otherwise (the thesis
     # changes the most reliable data last): a factor of two away from the file costs as much
     # as the measurement noise over the whole fit.
     prior_weight = PRIOR_NOISE_K * math.sqrt(max(n_res, 1))
-    return fn, n_res, counter
+    fn = Residuals(
+        dataclasses.replace(setup, progress=None),
+        plan,
+        tuple(names),
+        n_core,
+        dict(fixed),
+        tuple(fixed_effects),
+        tuple(fitted_effects),
+        prior_weight,
+    )
+    return fn, n_res
 
 
 def fit(
@@ -270,7 +300,8 @@ def fit(
     if not names:
         return FitResult(dict(start), (), 0.0, math.nan)
     fixed = {k: v for k, v in start.items() if k not in names}
-    fn, n_res, counter = _residual_fn(setup, recs, stage, names, fixed, fixed_effects, fitted)
+    fn, n_res = _residual_fn(setup, recs, stage, names, fixed, fixed_effects, fitted)
+    counter = [0]
     if n_res < len(names) + 2:
         log.info("stage %s: %d residual samples, not enough to fit; skipped", stage, n_res)
         return FitResult(dict(start), (), 0.0, math.nan)
@@ -297,20 +328,24 @@ def fit(
         key = x.tobytes()
         if key not in cache:
             cache.clear()
+            counter[0] += 1
             cache[key] = fn(x)
         return cache[key]
 
     def jac(x: FloatArray) -> FloatArray:
         f0 = fun(x)
-        cols = []
+        hs, points = [], []
         for i in range(len(x)):
             h = steps[i] if steps[i] > 0 else 0.03 * max(abs(x[i]), 0.1)
             if x[i] + h > hi_a[i]:
                 h = -h  # step inwards at the upper bound
             xh = x.copy()
             xh[i] += h
-            cols.append((fn(xh) - f0) / h)
-        return np.column_stack(cols)
+            hs.append(h)
+            points.append(xh)
+        counter[0] += len(points)
+        runs = run_many(_call, fn, points)
+        return np.column_stack([(r - f0) / h for r, h in zip(runs, hs, strict=True)])
 
     best = None
     for x_init in trials:

@@ -22,6 +22,7 @@ stops when no candidate is accepted.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Callable, Sequence
@@ -32,8 +33,10 @@ import numpy as np
 from vtms_ecu.calibration import fit as ft
 from vtms_ecu.calibration import parameters as cp
 from vtms_ecu.calibration.data import Recording
+from vtms_ecu.calibration.parallel import run_many
 from vtms_ecu.calibration.residuals import Suspect, analyse, effect_support
 from vtms_ecu.model.effects import EFFECTS, Effect
+from vtms_ecu.model.linalg import FloatArray
 
 log = logging.getLogger(__name__)
 
@@ -133,6 +136,23 @@ def segment_rmse(setup: ft.Setup, cand: ft.Candidate, val: Sequence[Recording], 
     return float(np.sqrt(np.mean(np.square(out)))) if out else _val_rmse(setup, cand, val, ch)
 
 
+def _bare(setup: ft.Setup) -> ft.Setup:
+    """The setup as worker processes get it (a progress callback does not travel)."""
+    return dataclasses.replace(setup, progress=None)
+
+
+def _segment_of(shared: tuple[ft.Setup, Sequence[Recording], str], cand: ft.Candidate) -> float:
+    return segment_rmse(shared[0], cand, shared[1], shared[2])
+
+
+def _val_of(shared: tuple[ft.Setup, Sequence[Recording], str], cand: ft.Candidate) -> float:
+    return _val_rmse(shared[0], cand, shared[1], shared[2])
+
+
+def _residuals_of(shared: tuple[ft.Setup, ft.Plan], cand: ft.Candidate) -> FloatArray:
+    return ft.plan_residuals(shared[0], shared[1], cand)
+
+
 def validation_score(
     setup: ft.Setup,
     cand: ft.Candidate,
@@ -143,7 +163,8 @@ def validation_score(
     """The verdict's validation figure: `segment_rmse` averaged over the jittered draws."""
     if not zs:
         return segment_rmse(setup, cand, val, ch)
-    return float(np.mean([segment_rmse(setup, jittered(cand, z), val, ch) for z in zs]))
+    runs = run_many(_segment_of, (_bare(setup), val, ch), [jittered(cand, z) for z in zs])
+    return float(np.mean(runs))
 
 
 def cal_rmse(setup: ft.Setup, plan: ft.Plan, cand: ft.Candidate) -> float:
@@ -186,16 +207,30 @@ def validation_probe(
     validation trips differ (another ambient, more crawling when hot). Costs one validation
     run per grid size; the full refit and the validation score still decide.
     """
-    out = {}
-    for name in names:
-        best = math.inf
-        for added in grid_sizes((EFFECTS[name].start(),)):
-            cand = ft.Candidate(current.values, (*current.effects, *added))
-            rmse = _val_rmse(setup, cand, val, ch)
-            if math.isfinite(rmse):
-                best = min(best, rmse)
-        out[name] = best
+    tried = [
+        (name, ft.Candidate(current.values, (*current.effects, *added)))
+        for name in names
+        for added in grid_sizes((EFFECTS[name].start(),))
+    ]
+    runs = run_many(_val_of, (_bare(setup), val, ch), [cand for _, cand in tried])
+    out = dict.fromkeys(names, math.inf)
+    for (name, _), rmse in zip(tried, runs, strict=True):
+        if math.isfinite(rmse):
+            out[name] = min(out[name], rmse)
     return out
+
+
+def _profile_point(
+    shared: tuple[ft.Setup, Sequence[Recording], ft.Candidate, ft.Plan],
+    added: tuple[Effect, ...],
+) -> float:
+    """Calibration RMSE with `added` held at its size and REFIT_WITH re-fitted briefly."""
+    setup, cal, current, plan = shared
+    core = [n for n in REFIT_WITH if n in cp.BY_NAME]
+    effects = (*current.effects, *added)
+    r = ft.fit(setup, cal, "all", core, current.values, effects, False, 1, PROFILE_NFEV)
+    cand = ft.Candidate({k: v for k, v in r.values.items() if k in cp.BY_NAME}, effects)
+    return cal_rmse(setup, plan, cand)
 
 
 def profile_start(
@@ -221,17 +256,13 @@ def profile_start(
     about PROFILE_NFEV Jacobians per size.
     """
     plan = plan if plan is not None else ft.make_plan(setup, cal, "all")
-    core = [n for n in REFIT_WITH if n in cp.BY_NAME]
-    best: tuple[float, tuple[Effect, ...]] | None = None
-    for added in grid_sizes(new):
-        effects = (*current.effects, *added)
-        r = ft.fit(setup, cal, "all", core, current.values, effects, False, 1, PROFILE_NFEV)
-        cand = ft.Candidate({k: v for k, v in r.values.items() if k in cp.BY_NAME}, effects)
-        rmse = cal_rmse(setup, plan, cand)
-        if best is None or rmse < best[0]:
-            best = (rmse, effects)
-    assert best is not None
-    return ft.Candidate(dict(current.values), best[1])
+    # Sequential on purpose: the fits' Jacobians run in the workers already, and a batch of
+    # whole fits (one chunk per process) measured no faster on the 2-core machine.
+    shared = (setup, cal, current, plan)
+    rmses = [_profile_point(shared, added) for added in grid_sizes(new)]
+    best = min(range(len(rmses)), key=lambda i: rmses[i])
+    best_effects = (*current.effects, *grid_sizes(new)[best])
+    return ft.Candidate(dict(current.values), best_effects)
 
 
 def refit(
@@ -293,19 +324,25 @@ def screen(
         return {n: math.nan for n in names}
     plan = ft.make_plan(setup, cal, "all")
     f0 = r0.fun
-    out = {}
+    steps = []  # (name, parameter's step, candidate with the step)
     for name in names:
         cls = EFFECTS[name]
-        cols = []
         for i, p in enumerate(cls.parameters):
             vals = [q.lo for q in cls.parameters]
             vals[i] = min(p.lo + p.scale, p.hi)
             on = ft.Candidate(current.values, (*current.effects, cls(tuple(vals))))
-            r_on = ft.plan_residuals(setup, plan, on)
+            steps.append((name, vals[i] - p.lo, on))
+    runs = run_many(_residuals_of, (_bare(setup), plan), [on for *_, on in steps])
+    out = {}
+    for name in names:
+        cols: list[FloatArray] = []
+        for (n, h, _), r_on in zip(steps, runs, strict=True):
+            if n != name:
+                continue
             if r_on.shape != f0.shape:
                 cols = []
                 break
-            cols.append((r_on - f0) / (vals[i] - p.lo))
+            cols.append((r_on - f0) / h)
         if not cols:
             out[name] = math.nan
             continue
@@ -315,6 +352,31 @@ def screen(
         sol = lsq_linear(a, -f0, bounds=(lo, np.full(a.shape[1], np.inf)))
         out[name] = float(np.sqrt(np.mean((f0 + a @ sol.x) ** 2)))
     return dict(sorted(out.items(), key=lambda kv: kv[1] if math.isfinite(kv[1]) else 1e9))
+
+
+def _evaluate(
+    shared: tuple[
+        ft.Setup,
+        Sequence[Recording],
+        Sequence[Recording],
+        ft.Candidate,
+        int,
+        Sequence[dict[str, float]],
+        ft.Plan,
+    ],
+    name: str,
+) -> tuple[ft.Candidate, float, float, float]:
+    """A shortlisted candidate refitted (the effects already added with it) and scored:
+    (candidate, validation score, calibration RMSE, plain validation RMSE)."""
+    setup, cal, val, start, nfev, zs, plan = shared
+    ch = setup.channels[0]
+    cand = refit(setup, cal, start, (EFFECTS[name].start(),), nfev)
+    return (
+        cand,
+        validation_score(setup, cand, val, ch, zs),
+        cal_rmse(setup, plan, cand),
+        _val_rmse(setup, cand, val, ch),
+    )
 
 
 def n_effective(setup: ft.Setup, cand: ft.Candidate, val: Sequence[Recording], ch: str) -> float:
@@ -417,12 +479,11 @@ def run_loop(
                     "probe_rmse_K": _round(probed.get(name)), "validation_rmse_K": None,
                     "score": None, "significant": False, "accepted": False,
                 })  # fmt: skip
-        for name in shortlist:
-            # The effects already added are refitted with the candidate.
-            cand = refit(setup, cal, start, (EFFECTS[name].start(),), candidate_nfev)
+        # The shortlist's refits and scores are independent: one chunk per worker.
+        shared = (_bare(setup), cal, val, start, candidate_nfev, zs, plan)
+        evaluated = run_many(_evaluate, shared, shortlist)
+        for name, (cand, rmse, cand_cal, plain) in zip(shortlist, evaluated, strict=True):
             added = cand.effects[-1]
-            rmse = validation_score(setup, cand, val, ch, zs)
-            cand_cal = cal_rmse(setup, plan, cand)
             k = len(added.parameters)
             score = n_eff * math.log(max(rmse, 1e-6) ** 2 / max(now, 1e-6) ** 2) + k * math.log(
                 n_eff
@@ -430,9 +491,8 @@ def run_loop(
             # The candidate nests the current model: a fit that does not lower the
             # calibration residual has not found the effect, whatever validation says.
             fits_better = cand_cal < ref_cal
-            # Nor may it make the plain validation RMSE worse by more than the minimum gain:
-            # the windowed score discounts a stretch, it must not hide a real loss.
-            plain = _val_rmse(setup, cand, val, ch)
+            # Nor may it make the plain validation RMSE worse by more than the minimum gain
+            # (`plain`): the windowed score discounts a stretch, it must not hide a real loss.
             significant = (
                 fits_better
                 and plain <= plain_now + MIN_GAIN_K
