@@ -31,7 +31,7 @@ def test_calibrate_writes_report_plots_and_a_loadable_vehicle_file(tmp_path, cap
     rc = main([
         "calibrate", str(cal), "--validate", str(val), "--vehicle", str(reference_vehicle_path()),
         "--out", str(out), "--quick", "--effects", "sensor_lag", "cabin_heater", "--rounds", "1",
-        "--dt", "4",
+        "--dt", "4", "--workers", "2",
     ])  # fmt: skip
     assert rc == 0
     rep = json.loads((out / "report.json").read_text())
@@ -66,3 +66,15 @@ def test_calibrate_fails_with_one_error_line_on_a_bad_channel(tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "oil_temp_degC" in err
+
+
+@pytest.mark.parametrize("workers", ["0", "300"])
+def test_calibrate_fails_with_one_error_line_on_a_bad_worker_count(tmp_path, capsys, workers):
+    vehicle = load_vehicle()
+    cal = _write(tmp_path, vehicle, "stopstart", 15.0, 1)
+    rc = main(["calibrate", str(cal), "--vehicle", str(reference_vehicle_path()), "--out",
+               str(tmp_path / "o"), "--workers", workers])  # fmt: skip
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --workers") and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()

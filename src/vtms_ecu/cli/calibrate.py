@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 from vtms_ecu.errors import ConfigError, DataError
@@ -33,6 +34,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--effects", nargs="*", default=None, help="candidate effects (default: all)")
     p.add_argument("--rounds", type=int, default=3, help="rounds of the effect loop")
     p.add_argument("--quick", action="store_true", help="fewer optimiser steps (a smoke run)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="processes for the model runs (default: $VTMS_CALIBRATION_WORKERS, else every"
+        " core; 1: this process only)",
+    )
     p.set_defaults(run=run)
 
 
@@ -55,6 +63,8 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--effects: unknown {', '.join(bad)} (known: {', '.join(EFFECTS)})")
     if not args.validate and not 0.05 <= args.holdout <= 0.7:
         raise DataError(f"--holdout: {args.holdout} outside [0.05, 0.7]")
+    if args.workers is not None and not 1 <= args.workers <= 256:
+        raise ConfigError(f"--workers: {args.workers} outside [1, 256]")
 
     from tqdm import tqdm
 
@@ -66,6 +76,11 @@ def run(args: argparse.Namespace) -> int:
         bars[0].update(1)
         bars[0].set_postfix_str(msg[:60])
 
+    from vtms_ecu.calibration import parallel
+
+    env_before = os.environ.get(parallel.ENV)
+    if args.workers is not None:
+        os.environ[parallel.ENV] = str(args.workers)
     try:
         rep = calibrate_files(
             args.data,
@@ -84,6 +99,11 @@ def run(args: argparse.Namespace) -> int:
     finally:
         for bar in bars:
             bar.close()
+        parallel.shutdown()
+        if env_before is None:
+            os.environ.pop(parallel.ENV, None)
+        else:
+            os.environ[parallel.ENV] = env_before
     for role in ("calibration", "validation"):
         for ch, m in rep["final"]["metrics"].get(role, {}).items():
             b = rep["baseline"]["metrics"][role][ch]
