@@ -11,12 +11,13 @@ plant, absent from the model) and adds one line per effect to the figures; it ta
 from __future__ import annotations
 
 import os
+import resource
 import tempfile
 import time
 from pathlib import Path
 
 from vtms_ecu.benchmarking import Report
-from vtms_ecu.calibration import plant
+from vtms_ecu.calibration import parallel, plant
 from vtms_ecu.calibration.pipeline import calibrate_recordings
 from vtms_ecu.vehicle import load_vehicle, reference_vehicle_path
 
@@ -25,6 +26,12 @@ HOUR_ROUTES = (
     ("cruise900+wltc+nedc", 20.0),
     ("stopstart+wltc+nedc", 25.0),
 )
+
+
+def _children_cpu_s() -> float:
+    """CPU time of the ended worker processes."""
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
 
 
 def run(quick: bool) -> Report:
@@ -37,14 +44,18 @@ def run(quick: bool) -> Report:
     ]
     rep.figures["plant_s"] = time.perf_counter() - t0
     rep.figures["recording_h"] = [round(r.duration_s / 3600, 2) for r in recs]
+    parallel.shutdown()  # the pool starts inside the timed part, and ends there
     with tempfile.TemporaryDirectory() as tmp:
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0, k0 = time.perf_counter(), time.process_time(), _children_cpu_s()
         out = calibrate_recordings(
             recs[:2], recs[2:], reference_vehicle_path(), Path(tmp), quick=quick
         )
+        parallel.shutdown()
         wall = time.perf_counter() - t0
-        # CPU time of this process: the figure that does not depend on the other load.
-        rep.figures["calibration_cpu_s"] = time.process_time() - c0
+        # CPU time of this process and its workers: the figure that does not depend on the
+        # other load (wall time falls with the workers, CPU time does not).
+        rep.figures["calibration_cpu_s"] = time.process_time() - c0 + _children_cpu_s() - k0
+    rep.figures["workers"] = parallel.workers()
     rep.figures["effects_added"] = ",".join(e["name"] for e in out["effects_added"]) or "none"
     rep.figures["candidates_tested"] = len(out["effects_tested"])
     m = out["final"]["metrics"]["validation"]["coolant_engine_out_degC"]
