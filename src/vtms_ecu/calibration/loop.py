@@ -481,6 +481,7 @@ def run_loop(
                 })  # fmt: skip
         # The shortlist's refits and scores are independent: one chunk per worker.
         shared = (_bare(setup), cal, val, start, candidate_nfev, zs, plan)
+        say(f"round {rnd}: refitting {', '.join(shortlist)}")
         evaluated = run_many(_evaluate, shared, shortlist)
         for name, (cand, rmse, cand_cal, plain) in zip(shortlist, evaluated, strict=True):
             added = cand.effects[-1]
