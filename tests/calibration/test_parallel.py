@@ -5,6 +5,9 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import subprocess
+import sys
+import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -102,3 +105,47 @@ def test_a_bad_worker_count_is_a_config_error(monkeypatch: pytest.MonkeyPatch, r
     monkeypatch.setenv(parallel.ENV, raw)
     with pytest.raises(ConfigError, match=parallel.ENV):
         parallel.workers()
+
+
+_ORPHAN_SCRIPT = """
+import os, sys, time
+from vtms_ecu.calibration import parallel
+
+def pid(shared, item):
+    return os.getpid()
+
+if __name__ == "__main__":
+    print(parallel.run_many(pid, None, [0, 1])[1], flush=True)
+    time.sleep(120)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads process states from /proc")
+def test_a_worker_does_not_outlive_its_killed_parent(tmp_path) -> None:
+    """A calibration killed from outside (SIGKILL: no atexit, no pool shutdown) must not
+    leave its worker processes behind."""
+    script = tmp_path / "calibrating.py"
+    script.write_text(_ORPHAN_SCRIPT)
+    env = {**os.environ, parallel.ENV: "2"}
+    parent = subprocess.Popen(
+        [sys.executable, str(script)], stdout=subprocess.PIPE, text=True, env=env
+    )
+    try:
+        worker = int(parent.stdout.readline())
+        assert worker != parent.pid and _alive(worker)
+    finally:
+        parent.kill()
+        parent.wait()
+        parent.stdout.close()
+    deadline = time.monotonic() + 30.0  # the worker's watch thread ends it at once
+    while _alive(worker) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _alive(worker)

@@ -23,6 +23,7 @@ import itertools
 import logging
 import multiprocessing
 import os
+import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -59,9 +60,17 @@ def workers() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
-def _mark_worker() -> None:
+def _start_worker() -> None:
     global _in_worker
     _in_worker = True
+    parent = multiprocessing.parent_process()
+    if parent is not None:  # a worker does not outlive a killed parent
+        threading.Thread(target=_exit_with, args=(parent,), daemon=True).start()
+
+
+def _exit_with(parent: multiprocessing.process.BaseProcess) -> None:
+    parent.join()
+    os._exit(0)
 
 
 def _run_chunk(fn: Callable[[Any, T], R], shared: Any, items: Sequence[T]) -> list[R]:
@@ -74,7 +83,7 @@ def _get_pool(n: int) -> ProcessPoolExecutor:
         if _pool is not None:
             _pool.shutdown()
         ctx = multiprocessing.get_context("spawn")
-        _pool = ProcessPoolExecutor(n, mp_context=ctx, initializer=_mark_worker)
+        _pool = ProcessPoolExecutor(n, mp_context=ctx, initializer=_start_worker)
         _pool_size = n
     return _pool
 
