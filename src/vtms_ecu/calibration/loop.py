@@ -479,11 +479,15 @@ def run_loop(
                     "probe_rmse_K": _round(probed.get(name)), "validation_rmse_K": None,
                     "score": None, "significant": False, "accepted": False,
                 })  # fmt: skip
-        # The shortlist's refits and scores are independent: one chunk per worker.
-        shared = (_bare(setup), cal, val, start, candidate_nfev, zs, plan)
-        say(f"round {rnd}: refitting {', '.join(shortlist)}")
-        evaluated = run_many(_evaluate, shared, shortlist)
-        for name, (cand, rmse, cand_cal, plain) in zip(shortlist, evaluated, strict=True):
+        for name in shortlist:
+            # The effects already added are refitted with the candidate. (The refits run one
+            # after the other, their Jacobians in the workers: a batch of whole refits, one
+            # chunk per process, leaves a process idle whenever the shortlist does not divide
+            # evenly, as the Seat's three candidates on two processes did: one at full load,
+            # the other at a third.)
+            cand, rmse, cand_cal, plain = _evaluate(
+                (setup, cal, val, start, candidate_nfev, zs, plan), name
+            )
             added = cand.effects[-1]
             k = len(added.parameters)
             score = n_eff * math.log(max(rmse, 1e-6) ** 2 / max(now, 1e-6) ** 2) + k * math.log(
