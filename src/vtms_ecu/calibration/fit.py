@@ -57,6 +57,10 @@ class Setup:
     channels: tuple[str, ...] = ("coolant_engine_out_degC",)
     progress: Callable[[str], None] | None = None
 
+    def for_workers(self) -> Setup:
+        """The setup as worker processes get it: a progress callback does not travel."""
+        return dataclasses.replace(self, progress=None)
+
     @property
     def opening_start_K(self) -> float:
         th = self.base.thermostat
@@ -255,7 +259,7 @@ def _residual_fn(
     # as the measurement noise over the whole fit.
     prior_weight = PRIOR_NOISE_K * math.sqrt(max(n_res, 1))
     fn = Residuals(
-        dataclasses.replace(setup, progress=None),
+        setup.for_workers(),
         plan,
         tuple(names),
         n_core,

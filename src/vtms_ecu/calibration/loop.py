@@ -22,7 +22,6 @@ stops when no candidate is accepted.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 from collections.abc import Callable, Sequence
@@ -136,11 +135,6 @@ def segment_rmse(setup: ft.Setup, cand: ft.Candidate, val: Sequence[Recording], 
     return float(np.sqrt(np.mean(np.square(out)))) if out else _val_rmse(setup, cand, val, ch)
 
 
-def _bare(setup: ft.Setup) -> ft.Setup:
-    """The setup as worker processes get it (a progress callback does not travel)."""
-    return dataclasses.replace(setup, progress=None)
-
-
 def _segment_of(shared: tuple[ft.Setup, Sequence[Recording], str], cand: ft.Candidate) -> float:
     return segment_rmse(shared[0], cand, shared[1], shared[2])
 
@@ -163,7 +157,7 @@ def validation_score(
     """The verdict's validation figure: `segment_rmse` averaged over the jittered draws."""
     if not zs:
         return segment_rmse(setup, cand, val, ch)
-    runs = run_many(_segment_of, (_bare(setup), val, ch), [jittered(cand, z) for z in zs])
+    runs = run_many(_segment_of, (setup.for_workers(), val, ch), [jittered(cand, z) for z in zs])
     return float(np.mean(runs))
 
 
@@ -212,25 +206,12 @@ def validation_probe(
         for name in names
         for added in grid_sizes((EFFECTS[name].start(),))
     ]
-    runs = run_many(_val_of, (_bare(setup), val, ch), [cand for _, cand in tried])
+    runs = run_many(_val_of, (setup.for_workers(), val, ch), [cand for _, cand in tried])
     out = dict.fromkeys(names, math.inf)
     for (name, _), rmse in zip(tried, runs, strict=True):
         if math.isfinite(rmse):
             out[name] = min(out[name], rmse)
     return out
-
-
-def _profile_point(
-    shared: tuple[ft.Setup, Sequence[Recording], ft.Candidate, ft.Plan],
-    added: tuple[Effect, ...],
-) -> float:
-    """Calibration RMSE with `added` held at its size and REFIT_WITH re-fitted briefly."""
-    setup, cal, current, plan = shared
-    core = [n for n in REFIT_WITH if n in cp.BY_NAME]
-    effects = (*current.effects, *added)
-    r = ft.fit(setup, cal, "all", core, current.values, effects, False, 1, PROFILE_NFEV)
-    cand = ft.Candidate({k: v for k, v in r.values.items() if k in cp.BY_NAME}, effects)
-    return cal_rmse(setup, plan, cand)
 
 
 def profile_start(
@@ -256,13 +237,19 @@ def profile_start(
     about PROFILE_NFEV Jacobians per size.
     """
     plan = plan if plan is not None else ft.make_plan(setup, cal, "all")
-    # Sequential on purpose: the fits' Jacobians run in the workers already, and a batch of
-    # whole fits (one chunk per process) measured no faster on the 2-core machine.
-    shared = (setup, cal, current, plan)
-    rmses = [_profile_point(shared, added) for added in grid_sizes(new)]
-    best = min(range(len(rmses)), key=lambda i: rmses[i])
-    best_effects = (*current.effects, *grid_sizes(new)[best])
-    return ft.Candidate(dict(current.values), best_effects)
+    core = [n for n in REFIT_WITH if n in cp.BY_NAME]
+    best: tuple[float, tuple[Effect, ...]] | None = None
+    # One size after the other, each fit's Jacobian in the workers: the six fits as one
+    # batch (a chunk per process) measured no faster on the 2-core machine.
+    for added in grid_sizes(new):
+        effects = (*current.effects, *added)
+        r = ft.fit(setup, cal, "all", core, current.values, effects, False, 1, PROFILE_NFEV)
+        cand = ft.Candidate({k: v for k, v in r.values.items() if k in cp.BY_NAME}, effects)
+        rmse = cal_rmse(setup, plan, cand)
+        if best is None or rmse < best[0]:
+            best = (rmse, effects)
+    assert best is not None
+    return ft.Candidate(dict(current.values), best[1])
 
 
 def refit(
@@ -332,7 +319,7 @@ def screen(
             vals[i] = min(p.lo + p.scale, p.hi)
             on = ft.Candidate(current.values, (*current.effects, cls(tuple(vals))))
             steps.append((name, vals[i] - p.lo, on))
-    runs = run_many(_residuals_of, (_bare(setup), plan), [on for *_, on in steps])
+    runs = run_many(_residuals_of, (setup.for_workers(), plan), [on for *_, on in steps])
     out = {}
     for name in names:
         cols: list[FloatArray] = []
@@ -352,31 +339,6 @@ def screen(
         sol = lsq_linear(a, -f0, bounds=(lo, np.full(a.shape[1], np.inf)))
         out[name] = float(np.sqrt(np.mean((f0 + a @ sol.x) ** 2)))
     return dict(sorted(out.items(), key=lambda kv: kv[1] if math.isfinite(kv[1]) else 1e9))
-
-
-def _evaluate(
-    shared: tuple[
-        ft.Setup,
-        Sequence[Recording],
-        Sequence[Recording],
-        ft.Candidate,
-        int,
-        Sequence[dict[str, float]],
-        ft.Plan,
-    ],
-    name: str,
-) -> tuple[ft.Candidate, float, float, float]:
-    """A shortlisted candidate refitted (the effects already added with it) and scored:
-    (candidate, validation score, calibration RMSE, plain validation RMSE)."""
-    setup, cal, val, start, nfev, zs, plan = shared
-    ch = setup.channels[0]
-    cand = refit(setup, cal, start, (EFFECTS[name].start(),), nfev)
-    return (
-        cand,
-        validation_score(setup, cand, val, ch, zs),
-        cal_rmse(setup, plan, cand),
-        _val_rmse(setup, cand, val, ch),
-    )
 
 
 def n_effective(setup: ft.Setup, cand: ft.Candidate, val: Sequence[Recording], ch: str) -> float:
@@ -485,10 +447,10 @@ def run_loop(
             # chunk per process, leaves a process idle whenever the shortlist does not divide
             # evenly, as the Seat's three candidates on two processes did: one at full load,
             # the other at a third.)
-            cand, rmse, cand_cal, plain = _evaluate(
-                (setup, cal, val, start, candidate_nfev, zs, plan), name
-            )
+            cand = refit(setup, cal, start, (EFFECTS[name].start(),), candidate_nfev)
             added = cand.effects[-1]
+            rmse = validation_score(setup, cand, val, ch, zs)
+            cand_cal = cal_rmse(setup, plan, cand)
             k = len(added.parameters)
             score = n_eff * math.log(max(rmse, 1e-6) ** 2 / max(now, 1e-6) ** 2) + k * math.log(
                 n_eff
@@ -496,8 +458,9 @@ def run_loop(
             # The candidate nests the current model: a fit that does not lower the
             # calibration residual has not found the effect, whatever validation says.
             fits_better = cand_cal < ref_cal
-            # Nor may it make the plain validation RMSE worse by more than the minimum gain
-            # (`plain`): the windowed score discounts a stretch, it must not hide a real loss.
+            # Nor may it make the plain validation RMSE worse by more than the minimum gain:
+            # the windowed score discounts a stretch, it must not hide a real loss.
+            plain = _val_rmse(setup, cand, val, ch)
             significant = (
                 fits_better
                 and plain <= plain_now + MIN_GAIN_K

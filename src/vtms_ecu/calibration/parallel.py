@@ -41,12 +41,11 @@ _pool: ProcessPoolExecutor | None = None
 _pool_size = 0
 _in_worker = False
 _broken = False  # the workers failed once: in-process from then on
-_nested = False  # this process is running its own chunk of a batch
 
 
 def workers() -> int:
     """Worker processes a batch may use (1: in this process)."""
-    if _in_worker or _nested or multiprocessing.current_process().daemon:
+    if _in_worker or multiprocessing.current_process().daemon:
         return 1
     raw = os.environ.get(ENV, "").strip()
     if raw:
@@ -103,7 +102,7 @@ def run_many(fn: Callable[[Any, T], R], shared: Any, items: Sequence[T]) -> list
     `fn` must be a module-level function and `shared` and the items picklable: `shared` (the
     recordings, the setup) travels once per chunk, not once per item.
     """
-    global _broken, _nested
+    global _broken
     n = min(workers(), len(items))
     if n <= 1 or _broken:
         return [fn(shared, item) for item in items]
@@ -111,12 +110,7 @@ def run_many(fn: Callable[[Any, T], R], shared: Any, items: Sequence[T]) -> list
     (a0, b0), *rest = itertools.pairwise(round(i * len(items) / n) for i in range(n + 1))
     pool = _get_pool(workers() - 1)
     futures = [pool.submit(_run_chunk, fn, shared, items[a:b]) for a, b in rest]
-    # Its own chunk runs without the pool: a batch inside it would queue behind the others.
-    _nested = True
-    try:
-        out = _run_chunk(fn, shared, items[a0:b0])
-    finally:
-        _nested = False
+    out = _run_chunk(fn, shared, items[a0:b0])
     try:
         for f in futures:
             out.extend(f.result())
