@@ -47,6 +47,19 @@ def test_fit_recovers_known_parameters_with_honest_uncertainties(vehicle):
     assert -1.0 <= r.correlation["heat_input_scale"]["radiator_ua"] <= 1.0
 
 
+def test_a_joint_pass_is_restarted_while_it_pays(vehicle):
+    # Passes cut short (two iterations each) stand in for a pass that stopped on a ripple of
+    # the cost: each restart goes on from where the last stopped, until one gains < 2 %.
+    setup = dataclasses.replace(plant_setup(vehicle), dt_s=2.0)
+    recs = [_model_recording(vehicle, setup, TRUE, "wltc+cruise600", 20.0, 3)]
+    start = cp.defaults()
+    one = ft.fit(setup, recs, "all", [p.name for p in cp.PARAMETERS], start, max_nfev=2)
+    joint = ft.joint_fit(setup, recs, start, max_nfev=2)
+    assert joint.rmse_K < (1 - ft.RESTART_GAIN) * one.rmse_K
+    for name, truth in TRUE.items():
+        assert abs(joint.values[name] - truth) < abs(one.values[name] - truth)
+
+
 # Shorter routes than the full matrix (`vtms-ecu bench calibration` with VTMS_BENCH_MATRIX=1)
 # to keep CI short: a cold NEDC into a WLTC to calibrate, a warm WLTC into stop-start to validate.
 CAL = (("nedc+wltc", 15.0),)

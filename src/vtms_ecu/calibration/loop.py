@@ -499,8 +499,7 @@ def run_loop(
         out.added.append(effect)
     if current.effects:
         # A last joint fit of every base parameter with all the effects.
-        r = ft.fit(setup, cal, "all", [p.name for p in cp.PARAMETERS], current.values,
-                   current.effects, True, 1, max_nfev)  # fmt: skip
+        r = ft.joint_fit(setup, cal, current.values, current.effects, max_nfev)
         core, fitted = ft.split_values(r.values, current.effects)
         joint = ft.Candidate(core, fitted)
         if validation_score(setup, joint, val, ch, zs) <= now:
