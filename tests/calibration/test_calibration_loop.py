@@ -128,6 +128,16 @@ def test_sensor_lag_in_the_plant_is_named_first_and_fixes_the_residual(
     # The plant's lag is 25 s (its hose and 1 s sensor come on top); the warm-up's heat
     # transfer trades against part of it. Far from the library's 5 s start either way.
     assert tau is not None and 12.0 <= tau <= 40.0
+    # The gain is the lag's own: its fitted base values with the lag switched off validate
+    # worse by more than the minimum gain (the loop's own-gain test), and the tested row says so.
+    setup, zs = plant_setup(vehicle, DT_S), loop.draws()
+    row = next(r for r in lr.tested if r["accepted"])
+    cand = ft.Candidate(lr.final.values, lr.final.effects[:1])
+    on = loop.validation_score(setup, cand, val, CH, zs)
+    off = loop.validation_score(setup, loop.switched_off(cand), val, CH, zs)
+    assert loop.switched_off(cand).effects == ()
+    assert row["validation_score_K"] <= (1 - loop.MIN_GAIN) * row["ablated_score_K"]
+    assert on <= (1 - loop.MIN_GAIN) * off
 
 
 @pytest.mark.slow

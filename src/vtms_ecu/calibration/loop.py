@@ -161,6 +161,11 @@ def validation_score(
     return float(np.mean(runs))
 
 
+def switched_off(cand: ft.Candidate) -> ft.Candidate:
+    """The candidate with its newest effect removed and its fitted base values kept."""
+    return ft.Candidate(cand.values, cand.effects[:-1])
+
+
 def cal_rmse(setup: ft.Setup, plan: ft.Plan, cand: ft.Candidate) -> float:
     """Calibration RMSE of a candidate over the whole calibration grid (all stages)."""
     r = ft.plan_residuals(setup, plan, cand)
@@ -461,8 +466,15 @@ def run_loop(
             # Nor may it make the plain validation RMSE worse by more than the minimum gain:
             # the windowed score discounts a stretch, it must not hide a real loss.
             plain = _val_rmse(setup, cand, val, ch)
+            # And the gain must be the effect's: the same refit with the new effect switched
+            # off must validate worse by the minimum gain. A refit moves the base parameters
+            # too, and in the rough hot phase a refit with an effect of next to no size can
+            # land on base values that happen to validate better than the null's.
+            ablated = validation_score(setup, switched_off(cand), val, ch, zs)
+            own_gain = rmse <= ablated * (1 - MIN_GAIN) and ablated - rmse >= MIN_GAIN_K
             significant = (
                 fits_better
+                and own_gain
                 and plain <= plain_now + MIN_GAIN_K
                 and score < 0
                 and rmse <= now * (1 - MIN_GAIN)
@@ -477,6 +489,7 @@ def run_loop(
                 "validation_rmse_K": round(plain, 4),
                 "validation_score_K": round(rmse, 4),
                 "reference_score_K": round(now, 4),
+                "ablated_score_K": round(ablated, 4),
                 "calibration_rmse_K": round(cand_cal, 4),
                 "score": round(score, 3),
                 "significant": significant,
@@ -484,8 +497,8 @@ def run_loop(
                 "parameters": added.as_dict(),
             }
             out.tested.append(row)
-            say(f"round {rnd}: {name:22s} validation score {rmse:.3f} K (reference {now:.3f} K)"
-                f" BIC {score:+.1f}")  # fmt: skip
+            say(f"round {rnd}: {name:22s} validation score {rmse:.3f} K (reference {now:.3f} K,"
+                f" effect off {ablated:.3f} K) BIC {score:+.1f}")  # fmt: skip
             if significant and (best is None or score < best[0]):
                 best = (score, rmse, cand, added)
         if best is None:

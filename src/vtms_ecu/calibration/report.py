@@ -192,12 +192,14 @@ def write_markdown(path: Path, rep: dict[str, Any]) -> None:
                      f"{s['heat_flow_correlation']:+.2f} |")  # fmt: skip
     lines += ["", "## Effects tested", "",
               "| round | effect | screened cal. RMSE [K] | probed val. RMSE [K] "
-              "| validation RMSE [K] | score | accepted |",
-              "|---|---|---|---|---|---|---|"]  # fmt: skip
+              "| validation RMSE [K] | validation score [K] | same, effect off [K] | BIC "
+              "| accepted |",
+              "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for t in rep["effects_tested"]:
         lines.append(f"| {t['round']} | {t['name']} | {_num(t.get('screen_rmse_K'))} | "
-                     f"{_num(t.get('probe_rmse_K'))} | "
-                     f"{_num(t['validation_rmse_K'])} | {_num(t['score'], '+.1f')} | "
+                     f"{_num(t.get('probe_rmse_K'))} | {_num(t['validation_rmse_K'])} | "
+                     f"{_num(t.get('validation_score_K'))} | {_num(t.get('ablated_score_K'))} | "
+                     f"{_num(t['score'], '+.1f')} | "
                      f"{'yes' if t['accepted'] else ''} |")  # fmt: skip
     lines += ["", "## Effects added", ""]
     if not rep["effects_added"]:
