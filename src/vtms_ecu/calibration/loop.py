@@ -15,9 +15,11 @@ with n_eff the validation time over the residual's measured correlation time (at
 minute; successive samples of a slow temperature are not independent) and k the effect's
 parameter count. The best candidate is accepted only if its score is negative *and* it lowers
 the validation score by at least MIN_GAIN (relative) and MIN_GAIN_K (absolute, above the
-sensor noise), its calibration RMSE is below both the null's and the start's, and its plain
-validation RMSE does not rise by more than MIN_GAIN_K: noise never earns an effect. The loop
-stops when no candidate is accepted.
+sensor noise), its calibration RMSE is below both the null's and the start's, its plain
+validation RMSE does not rise by more than MIN_GAIN_K, and the same refit with the new effect
+switched off validates worse by the same minimum gain (the gain is the effect's, not the
+refitted base parameters'): noise never earns an effect. The loop stops when no candidate is
+accepted.
 """
 
 from __future__ import annotations
