@@ -220,8 +220,9 @@ def test_outputs_decode_to_sane_values(bus_session) -> None:
 def test_first_frame_soon_after_start(bus_session) -> None:
     # The target is 2 s (measured on the host by `vtms-ecu bench service`: about 1 s). In the
     # guest every syscall of the imports is 10-30x slower, the vehicle process shares its one
-    # CPU, and on a loaded host start-ups of 4-8 s were seen: this only catches a hang.
-    assert bus_session["startup_s"] < 15.0
+    # CPU, and start-ups of 4-8 s were seen on a loaded host, 15.9 s once on an idle one: this
+    # only catches a hang (the first frame's candump gives up after 30 s).
+    assert bus_session["startup_s"] < 25.0
 
 
 def test_wrong_crc_frames_ignored_and_counted(bus_session) -> None:
