@@ -454,17 +454,14 @@ def joint_fit(
 ) -> FitResult:
     """All base parameters and the effects' parameters together, restarted while it pays."""
     names = [p.name for p in cp.PARAMETERS]
-    core, eff = dict(values), tuple(effects)
-    best: FitResult | None = None
-    for _ in range(JOINT_PASSES):
-        r = fit(setup, recs, "all", names, core, eff, True, 1, max_nfev)
-        if best is not None and not r.rmse_K < best.rmse_K * (1.0 - RESTART_GAIN):
-            if r.rmse_K < best.rmse_K:
-                best = r
+    best = fit(setup, recs, "all", names, values, effects, True, 1, max_nfev)
+    for _ in range(JOINT_PASSES - 1):
+        r = fit(setup, recs, "all", names, *split_values(best.values, effects), True, 1, max_nfev)
+        paid = r.rmse_K < best.rmse_K * (1.0 - RESTART_GAIN)
+        if r.rmse_K < best.rmse_K:
+            best = r
+        if not paid:
             break
-        best = r
-        core, eff = split_values(r.values, eff)
-    assert best is not None
     return best
 
 
