@@ -190,3 +190,26 @@ def test_the_validation_probe_points_at_the_effect_in_the_validation_data(vehicl
     assert probed["air_recirculation"] <= 0.1
     # The runner-up stays well off (0.48 K measured): four times the noise, as a margin.
     assert sorted(probed.values())[1] > 0.2
+
+
+def test_the_refit_moves_the_base_parameters_together_with_a_new_effect(vehicle):
+    # Data from the model itself (the file's values) with EGR heat of 3 % of the fuel power
+    # at part load. The staged calibration without the effect spreads that heat over several
+    # base parameters (heat input 1.08 here). The refit's stages alone keep the profile's
+    # grid size (1.875 %) and leave the calibration at 0.109 K; its last joint pass (see
+    # loop.refit) moves the base parameters together with the share.
+    effect = EFFECTS["egr_cooler"]((0.03,))
+    setup, data = _model_data(vehicle, effect, "nedc+wltc", 15.0, 5)
+    values, _ = ft.calibrate_staged(setup, [data], starts=1, max_nfev=10)
+    bent = ft.Candidate(values)
+    plan = ft.make_plan(setup, [data], "all")
+    got = loop.refit(setup, [data], bent, (EFFECTS["egr_cooler"].start(),), 10)
+    before, after = loop.cal_rmse(setup, plan, bent), loop.cal_rmse(setup, plan, got)
+    share = got.effects[0].values[0]
+    print(f"egr refit: calibration {before:.3f} -> {after:.3f} K, share {share:.4f}, heat input"
+          f" {values['heat_input_scale']:.3f} -> {got.values['heat_input_scale']:.3f}")  # fmt: skip
+    assert after < 0.5 * before
+    # Off the profile's grid, towards the truth; the htc and air-path multipliers the
+    # effect trades against keep some of it.
+    assert 0.02 <= share <= 0.04
+    assert abs(got.values["heat_input_scale"] - 1.0) < 0.5 * abs(values["heat_input_scale"] - 1.0)

@@ -4,10 +4,11 @@ Each round screens every effect not yet in the model (a linearised score test on
 calibration data, and a look at the validation data over a coarse grid of sizes for what the
 base parameters can mimic there), then adds the best few, each at the best size of a coarse
 grid (`profile_start`), and re-fits each on the calibration data stage by stage (`refit`:
-warm-up, then thermostat, each stage's base parameters with all effects' parameters); the
-round's null model gets the same refit from the same start. Each is then scored on the
-validation data (`validation_score`: the RMS over 10-minute windows of the RMSE, averaged
-over small jittered draws of the parameters) with an information criterion (BIC),
+warm-up, then thermostat, each stage's base parameters with all effects' parameters, then
+all parameters jointly); the round's null model gets the same refit from the same start.
+Each is then scored on the validation data (`validation_score`: the RMS over 10-minute
+windows of the RMSE, averaged over small jittered draws of the parameters) with an
+information criterion (BIC),
 
     score = n_eff * ln(s_new^2 / s_now^2) + k * ln(n_eff),
 
@@ -243,20 +244,34 @@ def profile_start(
     from this grid it starts at 5 K and validates at 0.48 K against 1.39 K. The grid costs
     about PROFILE_NFEV Jacobians per size.
     """
+    return profile(setup, cal, current, new, plan)[0]
+
+
+def profile(
+    setup: ft.Setup,
+    cal: Sequence[Recording],
+    current: ft.Candidate,
+    new: Sequence[Effect],
+    plan: ft.Plan | None = None,
+) -> tuple[ft.Candidate, ft.Candidate]:
+    """`profile_start`'s best size with the current base values, and with its quick fit's.
+
+    With no new effect, the quick fit of the current model alone (the null's profile).
+    """
     plan = plan if plan is not None else ft.make_plan(setup, cal, "all")
     core = [n for n in REFIT_WITH if n in cp.BY_NAME]
-    best: tuple[float, tuple[Effect, ...]] | None = None
+    best: tuple[float, ft.Candidate] | None = None
     # One size after the other, each fit's Jacobian in the workers: the six fits as one
     # batch (a chunk per process) measured no faster on the 2-core machine.
-    for added in grid_sizes(new):
+    for added in grid_sizes(new) if new else [()]:
         effects = (*current.effects, *added)
         r = ft.fit(setup, cal, "all", core, current.values, effects, False, 1, PROFILE_NFEV)
         cand = ft.Candidate({k: v for k, v in r.values.items() if k in cp.BY_NAME}, effects)
         rmse = cal_rmse(setup, plan, cand)
         if best is None or rmse < best[0]:
-            best = (rmse, effects)
+            best = (rmse, cand)
     assert best is not None
-    return ft.Candidate(dict(current.values), best[1])
+    return ft.Candidate(dict(current.values), best[1].effects), best[1]
 
 
 def refit(
@@ -278,14 +293,24 @@ def refit(
     and a fit there finds lucky spots that do not validate. The warm-up's residual is
     smooth; the thermostat stage moves the opening curves as a whole. The hot stage's
     parameters stay as the baseline fitted them. The refit starts from the best point of
-    `profile_start`'s coarse grid of the new effects' sizes, and returns whichever of its
-    start and its stages' results fits the whole calibration best: a stage fits its own
-    part of the data and may trade the rest away (a warm-up refit of the heat input that
-    puts EGR heat back into heat_input_scale and spoils the hot phase).
+    `profile_start`'s coarse grid of the new effects' sizes.
+
+    Last comes a joint pass of every parameter (`ft.joint_fit`) from the profile's own quick
+    fit at that size. An effect that the baseline has spread over several base parameters
+    at once is only found by moving them together: on the reference plant's EGR data the
+    stages took the share to nil (the warm-up refit puts the EGR heat back into
+    heat_input_scale), while the joint pass from the profile's point took the calibration
+    RMSE from 0.74 to 0.39 K at a share of 3.1 % (the plant's 5 % in another form). From
+    the current base values at the same size it stalled at 0.71 K: the profile's quick fit
+    has already moved the radiator and the thermostat towards the effect. A joint pass can
+    also land on base values that validate well with an effect of next to no size; the
+    loop's own-gain test catches those. The null gets the same refit (its profile is the
+    quick fit alone). The refit returns whichever of its start, its stages' results and the
+    joint pass fits the whole calibration best: a stage fits its own part of the data and
+    may trade the rest away.
     """
     plan = ft.make_plan(setup, cal, "all")
-    if new:
-        current = profile_start(setup, cal, current, new, plan)
+    current, quick = profile(setup, cal, current, new, plan)
     values, effects = dict(current.values), current.effects
     best = (cal_rmse(setup, plan, current), current)
     for stage in REFIT_STAGES:
@@ -295,6 +320,13 @@ def refit(
         rmse = cal_rmse(setup, plan, cand)
         if rmse < best[0]:
             best = (rmse, cand)
+    # Last, all parameters together (`ft.joint_fit`) from the profile's quick fit at the
+    # chosen size.
+    r = ft.joint_fit(setup, cal, quick.values, quick.effects, max_nfev)
+    cand = ft.Candidate(*ft.split_values(r.values, quick.effects))
+    rmse = cal_rmse(setup, plan, cand)
+    if rmse < best[0]:
+        best = (rmse, cand)
     return best[1]
 
 
