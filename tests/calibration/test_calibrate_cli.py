@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import platform
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -48,6 +50,11 @@ def test_calibrate_writes_report_plots_and_a_loadable_vehicle_file(tmp_path, cap
         assert list(per["validation"]) == [val.stem]
         assert per["validation"][val.stem]["coolant_engine_out_degC"] == m
     assert {t["name"] for t in rep["effects_tested"]} == {"sensor_lag", "cabin_heater"}
+    # What the result's last bits depend on: numpy's vector code for this CPU among them.
+    env = rep["environment"]
+    assert env["numpy"] == np.__version__ and env["python"] == platform.python_version()
+    assert set(env["numpy_simd_dispatched"]) <= set(np._core._multiarray_umath.__cpu_dispatch__)
+    assert f"numpy {np.__version__}" in (out / "report.md").read_text()
     for png in ("measured_vs_model.png", "residual_vs_suspects.png"):
         assert (out / png).stat().st_size > 1000
     loaded = load_vehicle(rep["vehicle_file"])

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
+import platform
 from collections.abc import Sequence
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -80,6 +83,45 @@ def warm_up_times(preds: Sequence[ft.Prediction]) -> list[dict[str, Any]]:
     return out
 
 
+# Environment variables that pick the vector code numpy and OpenBLAS run.
+KERNEL_ENV = ("NPY_DISABLE_CPU_FEATURES", "NPY_ENABLE_CPU_FEATURES", "OPENBLAS_CORETYPE")
+
+
+def environment() -> dict[str, Any]:
+    """What the last bits of a calibration depend on besides its inputs.
+
+    The hot phase of a route is hypersensitive to the parameters (the thermostat's
+    hysteresis, see `loop.refit`), so round-off differences of the vector code numpy picks
+    for this CPU (AVX2 or AVX-512) can send a fit into another basin: the same data and
+    settings calibrate differently on another machine. Recorded so that a result can be
+    traced, and reproduced with the same variables (`KERNEL_ENV`) set.
+    """
+    try:
+        from numpy._core import _multiarray_umath as mu
+
+        simd = [k for k in mu.__cpu_dispatch__ if mu.__cpu_features__.get(k)]
+        baseline = list(mu.__cpu_baseline__)
+    except (ImportError, AttributeError):  # another numpy layout: leave it unrecorded
+        simd, baseline = [], []
+
+    def version(dist: str) -> str | None:
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            return None
+
+    return {
+        "vtms_ecu": version("vtms-ecu"),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "scipy": version("scipy"),
+        "machine": platform.machine(),
+        "numpy_simd_baseline": baseline,
+        "numpy_simd_dispatched": simd,
+        "kernel_env": {k: os.environ[k] for k in KERNEL_ENV if k in os.environ},
+    }
+
+
 def build_report(
     setup: ft.Setup,
     lr: LoopResult,
@@ -137,6 +179,7 @@ def build_report(
         ],
         "vehicle_file": vehicle_file,
         "settings": {"dt_s": setup.dt_s, "grid_s": setup.spacing_s},
+        "environment": environment(),
     }
     return _round(report), {"baseline": base_p, "final": fin_p}
 
@@ -150,7 +193,14 @@ def write_markdown(path: Path, rep: dict[str, Any]) -> None:
     lines += [f"- calibration data: {', '.join(rep['datasets']['calibration'])}",
               f"- validation data: {', '.join(rep['datasets']['validation'])}",
               f"- channels: {', '.join(rep['channels'])}",
-              f"- vehicle file written: `{rep['vehicle_file']}`", ""]  # fmt: skip
+              f"- vehicle file written: `{rep['vehicle_file']}`"]  # fmt: skip
+    env = rep.get("environment", {})
+    if env:
+        simd = " ".join(env["numpy_simd_dispatched"]) or "baseline only"
+        lines.append(f"- numerics: numpy {env['numpy']} (vector code {simd}), scipy "
+                     f"{env['scipy']}, {env['machine']}"
+                     + "".join(f", {k}={v}" for k, v in env["kernel_env"].items()))  # fmt: skip
+    lines.append("")
     lines += ["## Before and after", "",
               "RMSE / max |error| in K: the vehicle file as given, calibrated without effects "
               "(baseline), calibrated with the effects added (final).", "",
