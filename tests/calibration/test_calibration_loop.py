@@ -208,6 +208,8 @@ def test_the_refit_moves_the_base_parameters_together_with_a_new_effect(vehicle)
     share = got.effects[0].values[0]
     print(f"egr refit: calibration {before:.3f} -> {after:.3f} K, share {share:.4f}, heat input"
           f" {values['heat_input_scale']:.3f} -> {got.values['heat_input_scale']:.3f}")  # fmt: skip
+    # Half: the stages alone end at 0.56 of the start (0.109 against 0.196 K), the joint
+    # pass at 0.38, near the 0.05 K noise.
     assert after < 0.5 * before
     # Off the profile's grid, towards the truth; the htc and air-path multipliers the
     # effect trades against keep some of it.

@@ -304,10 +304,12 @@ def refit(
     the current base values at the same size it stalled at 0.71 K: the profile's quick fit
     has already moved the radiator and the thermostat towards the effect. A joint pass can
     also land on base values that validate well with an effect of next to no size; the
-    loop's own-gain test catches those. The null gets the same refit (its profile is the
-    quick fit alone). The refit returns whichever of its start, its stages' results and the
-    joint pass fits the whole calibration best: a stage fits its own part of the data and
-    may trade the rest away.
+    loop's own-gain test catches those where switching the effect off changes little, not
+    where it moves the level the thermostat's band holds in a hot stop-start (on the
+    plant's pair row a third effect of 3.5 W/K scored 0.35 K, 0.65 K switched off). The
+    null gets the same refit (its profile is the quick fit alone). The refit returns
+    whichever of its start, its stages' results and the joint pass fits the whole
+    calibration best: a stage fits its own part of the data and may trade the rest away.
     """
     plan = ft.make_plan(setup, cal, "all")
     current, quick = profile(setup, cal, current, new, plan)
@@ -320,8 +322,6 @@ def refit(
         rmse = cal_rmse(setup, plan, cand)
         if rmse < best[0]:
             best = (rmse, cand)
-    # Last, all parameters together (`ft.joint_fit`) from the profile's quick fit at the
-    # chosen size.
     r = ft.joint_fit(setup, cal, quick.values, quick.effects, max_nfev)
     cand = ft.Candidate(*ft.split_values(r.values, quick.effects))
     rmse = cal_rmse(setup, plan, cand)
