@@ -182,3 +182,64 @@ def test_jittered_draws_are_reproducible_small_and_inside_the_bounds():
         # Bounds hold: a lag at 0 stays at 0, a heater at its upper bound stays there.
         assert j.effects[0].values == (0.0,)
         assert j.effects[1].values[0] <= 1000.0
+
+
+# A round's figures for one candidate, as the loop measured them on the reference plant's EGR
+# data (calibration NEDC+WLTC at 15 degC and cruise + stop-start at 5 degC; validation WLTC +
+# stop-start at 25 degC and a cold NEDC; numpy's AVX2 code). Validation figures are scores,
+# `plain` the plain RMSE; reference: the round's current model; ablated: effect switched off.
+EGR_ROUND = {
+    "k": 1, "n_eff": 7.7, "n_eff_cal": 74.6, "reference_score": 0.920, "reference_plain": 0.891,
+    "reference_cal": 0.495,
+}  # fmt: skip
+
+
+def _figures(**kw):
+    return loop.Figures(**{**EGR_ROUND, **kw})
+
+
+def test_an_effect_the_validation_cannot_tell_from_the_base_parameters_earns_on_calibration():
+    # The EGR candidate: at part load its heat is the heat input's scale on the validation
+    # routes, so the baseline (heat input 1.24) validates as well; on calibration it takes
+    # the RMSE from 0.495 to 0.323 K, and switched off it loses both fits.
+    egr = _figures(score=0.939, ablated_score=1.992, plain=0.840, cal=0.323, ablated_cal=1.554)
+    assert egr.bic > 0  # no validation evidence
+    assert egr.cal_bic < 0
+    assert egr.evidence() == "calibration"
+    # The same figures with the validation refuting it by more than the minimum gain: none.
+    refuted = dataclasses.replace(egr, score=0.920 + loop.MIN_GAIN_K + 0.01)
+    assert refuted.evidence() is None
+    # Nor may its plain validation RMSE rise at all (0.891 K the current model's).
+    assert dataclasses.replace(egr, plain=0.90).evidence() is None
+
+
+def test_calibration_evidence_needs_the_effect_itself_to_carry_the_gain():
+    # A cabin heater of 0.001 W/K: its refit landed 16 % lower on calibration (and far lower
+    # on validation) by the base values alone; switched off it is the same model.
+    cabin = _figures(score=0.431, ablated_score=0.431, plain=0.401, cal=0.414, ablated_cal=0.414)
+    assert cabin.evidence() is None
+    # Even with a calibration gain above CAL_GAIN the own-gain tests reject it.
+    assert dataclasses.replace(cabin, cal=0.35, ablated_cal=0.35).evidence() is None
+    # A sensor lag of 1.4 s: 21 % on calibration, but switched off it validates only
+    # 0.058 K worse, below the minimum gain.
+    lag = _figures(score=0.820, ablated_score=0.878, plain=0.745, cal=0.389, ablated_cal=0.496)
+    assert lag.evidence() is None
+    # Below CAL_GAIN on calibration the validation must show the gain.
+    small = _figures(score=0.900, ablated_score=1.5, plain=0.85, cal=0.42, ablated_cal=1.2)
+    assert small.cal <= (1 - loop.MIN_GAIN) * small.reference_cal
+    assert small.cal > (1 - loop.CAL_GAIN) * small.reference_cal
+    assert small.evidence() is None
+
+
+def test_validation_evidence_goes_first_and_needs_the_minimum_gain():
+    # The EGR candidate of the AVX-512 numerics: validation score 1.059 -> 0.731 K.
+    validated = _figures(
+        reference_score=1.059, reference_plain=0.99, score=0.731, ablated_score=1.513,
+        plain=0.73, cal=0.39, ablated_cal=1.4,
+    )  # fmt: skip
+    assert validated.evidence() == "validation"
+    # A gain of 0.09 K is below MIN_GAIN_K, with a calibration gain below CAL_GAIN: none.
+    short = dataclasses.replace(validated, score=0.969, cal=0.45, reference_cal=0.47)
+    assert short.evidence() is None
+    # A candidate that does not lower the calibration residual has not found the effect.
+    assert dataclasses.replace(validated, cal=0.5, reference_cal=0.49).evidence() is None

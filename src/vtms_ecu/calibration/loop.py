@@ -19,8 +19,17 @@ the validation score by at least MIN_GAIN (relative) and MIN_GAIN_K (absolute, a
 sensor noise), its calibration RMSE is below both the null's and the start's, its plain
 validation RMSE does not rise by more than MIN_GAIN_K, and the same refit with the new effect
 switched off validates worse by the same minimum gain (the gain is the effect's, not the
-refitted base parameters'): noise never earns an effect. The loop stops when no candidate is
-accepted.
+refitted base parameters'): noise never earns an effect.
+
+A candidate may also earn its place on the calibration data, where the validation data
+cannot tell it from what the base parameters mimic (EGR heat at part load against the heat
+input's scale on a validation set of part-load warm-ups): its calibration RMSE must be
+CAL_GAIN below the null's with a negative BIC on the calibration residual, the effect
+switched off must fit the calibration worse by MIN_GAIN and validate worse by the minimum
+gain (the own-gain test above), and the validation may not refute it (its plain RMSE may
+not rise, its score not by more than MIN_GAIN_K). A candidate with validation
+evidence goes before one with calibration evidence alone. The loop stops when no candidate
+is accepted.
 """
 
 from __future__ import annotations
@@ -49,6 +58,11 @@ CORRELATION_TIME_S = 60.0
 # `refit`), so that a candidate's extra free parameter in a rough fit does not earn it.
 MIN_GAIN = 0.10
 MIN_GAIN_K = 0.1  # and absolute: twice the noise of a good sensor, one 0.1 K step
+# Relative drop of the calibration RMSE below the null's for a candidate with calibration
+# evidence alone: twice MIN_GAIN. The rough hot phase alone has taken a refit with an effect
+# of no size (0.001 W/K of cabin heater, which the own-gain tests reject) 16 % below the
+# null on the reference plant's EGR data.
+CAL_GAIN = 0.2
 MAX_ROUNDS = 3
 SHORTLIST = 3  # candidates per round refitted in full after the linearised screening
 # Base parameters of the screening's Jacobian: those an added effect trades against most.
@@ -406,6 +420,73 @@ def n_effective(setup: ft.Setup, cand: ft.Candidate, val: Sequence[Recording], c
     return max(total_s / corr, 2.0)
 
 
+@dataclass(frozen=True)
+class Figures:
+    """What a round measured of one candidate, and the verdict on it (`evidence`).
+
+    Validation figures are `validation_score`s except `plain` (the plain RMSE); `reference_*`
+    are the round's current model (its calibration figure the lower of the start's and the
+    null refit's), `ablated_*` the candidate with its new effect switched off.
+    """
+
+    k: int  # the effect's parameter count
+    n_eff: float  # independent samples of the validation residual (`n_effective`)
+    n_eff_cal: float  # and of the calibration residual
+    score: float
+    reference_score: float
+    ablated_score: float
+    plain: float
+    reference_plain: float
+    cal: float
+    reference_cal: float
+    ablated_cal: float
+
+    @property
+    def bic(self) -> float:
+        """The BIC on the validation score against the current model's (negative: better)."""
+        return _bic(self.n_eff, self.score, self.reference_score, self.k)
+
+    @property
+    def cal_bic(self) -> float:
+        """The same on the calibration RMSE against the null's."""
+        return _bic(self.n_eff_cal, self.cal, self.reference_cal, self.k)
+
+    def evidence(self) -> str | None:
+        """'validation', 'calibration' (see the module's docstring) or None: not significant."""
+        # The gain must be the effect's: the same refit with the new effect switched off
+        # must validate worse by the minimum gain. A refit moves the base parameters too,
+        # and in the rough hot phase a refit with an effect of next to no size can land on
+        # base values that happen to validate better than the null's.
+        ablated, score = self.ablated_score, self.score
+        own_gain = score <= ablated * (1 - MIN_GAIN) and ablated - score >= MIN_GAIN_K
+        # Nor may it make the plain validation RMSE worse by more than the minimum gain: the
+        # windowed score discounts a stretch, it must not hide a real loss.
+        plain_ok = self.plain <= self.reference_plain + MIN_GAIN_K
+        # The candidate nests the current model: a fit that does not lower the calibration
+        # residual has not found the effect, whatever validation says.
+        if not (own_gain and plain_ok and self.cal < self.reference_cal):
+            return None
+        now = self.reference_score
+        if self.bic < 0 and score <= now * (1 - MIN_GAIN) and now - score >= MIN_GAIN_K:
+            return "validation"
+        # A large calibration gain, carried by the effect itself, that the validation data
+        # do not refute: the plain RMSE does not rise at all, the score by less than the
+        # minimum gain (the spread of its windows' luck in the hot phase, see `refit`).
+        if (
+            self.cal <= self.reference_cal * (1 - CAL_GAIN)
+            and self.cal_bic < 0
+            and self.cal <= self.ablated_cal * (1 - MIN_GAIN)
+            and score <= now + MIN_GAIN_K
+            and self.plain <= self.reference_plain
+        ):
+            return "calibration"
+        return None
+
+
+def _bic(n_eff: float, rmse: float, reference: float, k: int) -> float:
+    return n_eff * math.log(max(rmse, 1e-6) ** 2 / max(reference, 1e-6) ** 2) + k * math.log(n_eff)
+
+
 def run_loop(
     setup: ft.Setup,
     cal: Sequence[Recording],
@@ -449,8 +530,10 @@ def run_loop(
         if null_rmse < now:
             current, now = null, null_rmse
         n_eff = n_effective(setup, current, val, ch)
+        n_eff_cal = n_effective(setup, current, cal, ch)
         plain_now = _val_rmse(setup, current, val, ch)
-        best: tuple[float, float, ft.Candidate, Effect] | None = None
+        # (evidence rank, BIC, validation score, candidate, its effect)
+        best: tuple[int, float, float, ft.Candidate, Effect] | None = None
         open_names = [n for n in names if not any(e.name == n for e in start.effects)]
         screened = screen(setup, cal, r0, start, open_names)
         for name, pred_rmse in screened.items():
@@ -491,29 +574,23 @@ def run_loop(
             rmse = validation_score(setup, cand, val, ch, zs)
             cand_cal = cal_rmse(setup, plan, cand)
             k = len(added.parameters)
-            score = n_eff * math.log(max(rmse, 1e-6) ** 2 / max(now, 1e-6) ** 2) + k * math.log(
-                n_eff
+            off = switched_off(cand)
+            fig = Figures(
+                k=k,
+                n_eff=n_eff,
+                n_eff_cal=n_eff_cal,
+                score=rmse,
+                reference_score=now,
+                ablated_score=validation_score(setup, off, val, ch, zs),
+                plain=_val_rmse(setup, cand, val, ch),
+                reference_plain=plain_now,
+                cal=cand_cal,
+                reference_cal=ref_cal,
+                ablated_cal=cal_rmse(setup, plan, off),
             )
-            # The candidate nests the current model: a fit that does not lower the
-            # calibration residual has not found the effect, whatever validation says.
-            fits_better = cand_cal < ref_cal
-            # Nor may it make the plain validation RMSE worse by more than the minimum gain:
-            # the windowed score discounts a stretch, it must not hide a real loss.
-            plain = _val_rmse(setup, cand, val, ch)
-            # And the gain must be the effect's: the same refit with the new effect switched
-            # off must validate worse by the minimum gain. A refit moves the base parameters
-            # too, and in the rough hot phase a refit with an effect of next to no size can
-            # land on base values that happen to validate better than the null's.
-            ablated = validation_score(setup, switched_off(cand), val, ch, zs)
-            own_gain = rmse <= ablated * (1 - MIN_GAIN) and ablated - rmse >= MIN_GAIN_K
-            significant = (
-                fits_better
-                and own_gain
-                and plain <= plain_now + MIN_GAIN_K
-                and score < 0
-                and rmse <= now * (1 - MIN_GAIN)
-                and now - rmse >= MIN_GAIN_K
-            )
+            evidence = fig.evidence()
+            score, cal_score, ablated, plain = fig.bic, fig.cal_bic, fig.ablated_score, fig.plain
+            off_cal, significant = fig.ablated_cal, evidence is not None
             row: dict[str, object] = {
                 "round": rnd,
                 "name": name,
@@ -525,23 +602,33 @@ def run_loop(
                 "reference_score_K": round(now, 4),
                 "ablated_score_K": round(ablated, 4),
                 "calibration_rmse_K": round(cand_cal, 4),
+                "reference_calibration_rmse_K": round(ref_cal, 4),
+                "ablated_calibration_rmse_K": round(off_cal, 4),
                 "score": round(score, 3),
+                "calibration_score": round(cal_score, 3),
                 "significant": significant,
+                "evidence": evidence,
                 "accepted": False,
                 "parameters": added.as_dict(),
             }
             out.tested.append(row)
             say(f"round {rnd}: {name:22s} validation score {rmse:.3f} K (reference {now:.3f} K,"
-                f" effect off {ablated:.3f} K) BIC {score:+.1f}")  # fmt: skip
-            if significant and (best is None or score < best[0]):
-                best = (score, rmse, cand, added)
+                f" effect off {ablated:.3f} K) BIC {score:+.1f}; calibration {cand_cal:.3f} K"
+                f" (null {ref_cal:.3f}, off {off_cal:.3f}) BIC {cal_score:+.1f}")  # fmt: skip
+            if significant:
+                key = (0, score) if evidence == "validation" else (1, cal_score)
+                if best is None or key < best[:2]:
+                    best = (*key, rmse, cand, added)
         if best is None:
             break
-        score, rmse, cand, effect = best
+        _, _, rmse, cand, effect = best
         for row in out.tested:
             if row["round"] == rnd and row["name"] == effect.name:
                 row["accepted"] = True
-        say(f"round {rnd}: added {effect.name} (validation score {now:.3f} -> {rmse:.3f} K)")
+        say(
+            f"round {rnd}: added {effect.name} on {'validation' if best[0] == 0 else 'calibration'}"
+            f" evidence (validation score {now:.3f} -> {rmse:.3f} K)"
+        )
         current, now = cand, rmse
         out.added.append(effect)
     if current.effects:

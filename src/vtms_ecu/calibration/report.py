@@ -243,17 +243,20 @@ def write_markdown(path: Path, rep: dict[str, Any]) -> None:
     lines += ["", "## Effects tested", "",
               "| round | effect | screened cal. RMSE [K] | probed val. RMSE [K] "
               "| validation RMSE [K] | validation score [K] | same, effect off [K] | BIC "
+              "| calibration RMSE [K] | same, effect off [K] | BIC on calibration | evidence "
               "| accepted |",
-              "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for t in rep["effects_tested"]:
         lines.append(f"| {t['round']} | {t['name']} | {_num(t.get('screen_rmse_K'))} | "
                      f"{_num(t.get('probe_rmse_K'))} | {_num(t['validation_rmse_K'])} | "
                      f"{_num(t.get('validation_score_K'))} | {_num(t.get('ablated_score_K'))} | "
-                     f"{_num(t['score'], '+.1f')} | "
+                     f"{_num(t['score'], '+.1f')} | {_num(t.get('calibration_rmse_K'))} | "
+                     f"{_num(t.get('ablated_calibration_rmse_K'))} | "
+                     f"{_num(t.get('calibration_score'), '+.1f')} | {t.get('evidence') or ''} | "
                      f"{'yes' if t['accepted'] else ''} |")  # fmt: skip
     lines += ["", "## Effects added", ""]
     if not rep["effects_added"]:
-        lines.append("None: no candidate improved the validation data significantly.")
+        lines.append("None: no candidate was significant on validation or calibration data.")
     for e in rep["effects_added"]:
         params = ", ".join(f"{k} = {v:.4g}" for k, v in e["parameters"].items())
         lines.append(f"- **{e['name']}** on {e['acts_on']} (uses {', '.join(e['depends_on'])}):"
