@@ -50,6 +50,13 @@ def test_calibrate_writes_report_plots_and_a_loadable_vehicle_file(tmp_path, cap
         assert list(per["validation"]) == [val.stem]
         assert per["validation"][val.stem]["coolant_engine_out_degC"] == m
     assert {t["name"] for t in rep["effects_tested"]} == {"sensor_lag", "cabin_heater"}
+    # Every candidate refitted says on which data it was significant, if on any; an added
+    # effect was significant on one of them.
+    for t in rep["effects_tested"]:
+        if t["validation_rmse_K"] is not None:
+            assert t["evidence"] in ("validation", "calibration", None)
+            assert (t["evidence"] is not None) == t["significant"]
+            assert not t["accepted"] or t["significant"]
     # What the result's last bits depend on: numpy's vector code for this CPU among them.
     env = rep["environment"]
     assert env["numpy"] == np.__version__ and env["python"] == platform.python_version()
