@@ -213,6 +213,23 @@ def test_an_effect_the_validation_cannot_tell_from_the_base_parameters_earns_on_
     assert dataclasses.replace(egr, plain=0.90).evidence() is None
 
 
+def test_calibration_evidence_is_refuted_by_a_validation_loss_that_would_count_as_a_gain():
+    # Round 2 of the cabin-heater row (AVX2 numerics), after the heater was added: a surface
+    # convection the plant lacks takes the calibration 0.516 -> 0.392 K (24 %) and carries it
+    # (0.757 K switched off), but its validation score rises 0.796 -> 0.878 K, 10.3 %: more
+    # than the relative minimum gain, although less than the absolute one. (Its plain RMSE was
+    # not logged; set to the current model's, so that the score alone decides.)
+    surface = _figures(
+        reference_score=0.796, reference_cal=0.516, score=0.878, ablated_score=1.262,
+        plain=0.891, cal=0.392, ablated_cal=0.757,
+    )  # fmt: skip
+    assert surface.cal <= (1 - loop.CAL_GAIN) * surface.reference_cal
+    assert surface.score - surface.reference_score < loop.MIN_GAIN_K
+    assert surface.evidence() is None
+    # A rise of 2 % with the same calibration figures does not refute it.
+    assert dataclasses.replace(surface, score=0.812).evidence() == "calibration"
+
+
 def test_calibration_evidence_needs_the_effect_itself_to_carry_the_gain():
     # A cabin heater of 0.001 W/K: its refit landed 16 % lower on calibration (and far lower
     # on validation) by the base values alone; switched off it is the same model.

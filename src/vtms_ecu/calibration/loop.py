@@ -27,7 +27,7 @@ input's scale on a validation set of part-load warm-ups): its calibration RMSE m
 CAL_GAIN below the null's with a negative BIC on the calibration residual, the effect
 switched off must fit the calibration worse by MIN_GAIN and validate worse by the minimum
 gain (the own-gain test above), and the validation may not refute it (its plain RMSE may
-not rise, its score not by more than MIN_GAIN_K). A candidate with validation
+not rise, its score not by MIN_GAIN relative or MIN_GAIN_K absolute). A candidate with validation
 evidence goes before one with calibration evidence alone. The loop stops when no candidate
 is accepted.
 """
@@ -470,13 +470,16 @@ class Figures:
         if self.bic < 0 and score <= now * (1 - MIN_GAIN) and now - score >= MIN_GAIN_K:
             return "validation"
         # A large calibration gain, carried by the effect itself, that the validation data
-        # do not refute: the plain RMSE does not rise at all, the score by less than the
-        # minimum gain (the spread of its windows' luck in the hot phase, see `refit`).
+        # do not refute: the plain RMSE does not rise at all, and the score rises by less
+        # than either measure of the minimum gain (a loss that would count as a gain the
+        # other way refutes it; below that it is the windows' luck in the hot phase, see
+        # `refit`).
         if (
             self.cal <= self.reference_cal * (1 - CAL_GAIN)
             and self.cal_bic < 0
             and self.cal <= self.ablated_cal * (1 - MIN_GAIN)
-            and score <= now + MIN_GAIN_K
+            and score < now * (1 + MIN_GAIN)
+            and score < now + MIN_GAIN_K
             and self.plain <= self.reference_plain
         ):
             return "calibration"
