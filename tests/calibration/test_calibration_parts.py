@@ -248,7 +248,7 @@ def test_calibration_evidence_needs_the_effect_itself_to_carry_the_gain():
     assert small.evidence() is None
 
 
-def test_validation_evidence_goes_first_and_needs_the_minimum_gain():
+def test_validation_evidence_needs_the_minimum_gain():
     # The EGR candidate of the AVX-512 numerics: validation score 1.059 -> 0.731 K.
     validated = _figures(
         reference_score=1.059, reference_plain=0.99, score=0.731, ablated_score=1.513,

@@ -535,8 +535,8 @@ def run_loop(
         n_eff = n_effective(setup, current, val, ch)
         n_eff_cal = n_effective(setup, current, cal, ch)
         plain_now = _val_rmse(setup, current, val, ch)
-        # (evidence rank, BIC, validation score, candidate, its effect)
-        best: tuple[int, float, float, ft.Candidate, Effect] | None = None
+        # ((evidence rank, BIC), evidence, validation score, candidate, its effect)
+        best: tuple[tuple[int, float], str, float, ft.Candidate, Effect] | None = None
         open_names = [n for n in names if not any(e.name == n for e in start.effects)]
         screened = screen(setup, cal, r0, start, open_names)
         for name, pred_rmse in screened.items():
@@ -576,10 +576,9 @@ def run_loop(
             added = cand.effects[-1]
             rmse = validation_score(setup, cand, val, ch, zs)
             cand_cal = cal_rmse(setup, plan, cand)
-            k = len(added.parameters)
             off = switched_off(cand)
             fig = Figures(
-                k=k,
+                k=len(added.parameters),
                 n_eff=n_eff,
                 n_eff_cal=n_eff_cal,
                 score=rmse,
@@ -592,45 +591,45 @@ def run_loop(
                 ablated_cal=cal_rmse(setup, plan, off),
             )
             evidence = fig.evidence()
-            score, cal_score, ablated, plain = fig.bic, fig.cal_bic, fig.ablated_score, fig.plain
-            off_cal, significant = fig.ablated_cal, evidence is not None
             row: dict[str, object] = {
                 "round": rnd,
                 "name": name,
                 "depends_on": list(EFFECTS[name].depends_on),
                 "screen_rmse_K": round(screened[name], 4),
                 "probe_rmse_K": _round(probed.get(name)),
-                "validation_rmse_K": round(plain, 4),
+                "validation_rmse_K": round(fig.plain, 4),
                 "validation_score_K": round(rmse, 4),
                 "reference_score_K": round(now, 4),
-                "ablated_score_K": round(ablated, 4),
+                "ablated_score_K": round(fig.ablated_score, 4),
                 "calibration_rmse_K": round(cand_cal, 4),
                 "reference_calibration_rmse_K": round(ref_cal, 4),
-                "ablated_calibration_rmse_K": round(off_cal, 4),
-                "score": round(score, 3),
-                "calibration_score": round(cal_score, 3),
-                "significant": significant,
+                "ablated_calibration_rmse_K": round(fig.ablated_cal, 4),
+                "score": round(fig.bic, 3),
+                "calibration_score": round(fig.cal_bic, 3),
+                "significant": evidence is not None,
                 "evidence": evidence,
                 "accepted": False,
                 "parameters": added.as_dict(),
             }
             out.tested.append(row)
             say(f"round {rnd}: {name:22s} validation score {rmse:.3f} K (reference {now:.3f} K,"
-                f" effect off {ablated:.3f} K) BIC {score:+.1f}; calibration {cand_cal:.3f} K"
-                f" (null {ref_cal:.3f}, off {off_cal:.3f}) BIC {cal_score:+.1f}")  # fmt: skip
-            if significant:
-                key = (0, score) if evidence == "validation" else (1, cal_score)
-                if best is None or key < best[:2]:
-                    best = (*key, rmse, cand, added)
+                f" effect off {fig.ablated_score:.3f} K) BIC {fig.bic:+.1f}; calibration"
+                f" {cand_cal:.3f} K (null {ref_cal:.3f}, off {fig.ablated_cal:.3f}) BIC"
+                f" {fig.cal_bic:+.1f}")  # fmt: skip
+            if evidence is not None:
+                # Validation evidence first, then the lowest BIC on the data that decided.
+                key = (0, fig.bic) if evidence == "validation" else (1, fig.cal_bic)
+                if best is None or key < best[0]:
+                    best = (key, evidence, rmse, cand, added)
         if best is None:
             break
-        _, _, rmse, cand, effect = best
+        _, evidence, rmse, cand, effect = best
         for row in out.tested:
             if row["round"] == rnd and row["name"] == effect.name:
                 row["accepted"] = True
         say(
-            f"round {rnd}: added {effect.name} on {'validation' if best[0] == 0 else 'calibration'}"
-            f" evidence (validation score {now:.3f} -> {rmse:.3f} K)"
+            f"round {rnd}: added {effect.name} on {evidence} evidence"
+            f" (validation score {now:.3f} -> {rmse:.3f} K)"
         )
         current, now = cand, rmse
         out.added.append(effect)
