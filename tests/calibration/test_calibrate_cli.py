@@ -57,6 +57,12 @@ def test_calibrate_writes_report_plots_and_a_loadable_vehicle_file(tmp_path, cap
             assert t["evidence"] in ("validation", "calibration", None)
             assert (t["evidence"] is not None) == t["significant"]
             assert not t["accepted"] or t["significant"]
+    # Every recording's own warm-up heat, in both roles (both are cold starts).
+    agree = rep["recording_consistency"]
+    assert [r["recording"] for r in agree["recordings"]] == [cal.stem, val.stem]
+    for r in agree["recordings"]:
+        assert r["scale"] > 0 and r["sigma"] > 0 and r["own_rmse_K"] > 0
+    assert "## Do the recordings agree?" in (out / "report.md").read_text()
     # What the result's last bits depend on: numpy's vector code for this CPU among them.
     env = rep["environment"]
     assert env["numpy"] == np.__version__ and env["python"] == platform.python_version()

@@ -10,6 +10,7 @@ from typing import Any
 from vtms_ecu.calibration import fit as ft
 from vtms_ecu.calibration import parameters as cp
 from vtms_ecu.calibration import report as rp
+from vtms_ecu.calibration.consistency import consistency
 from vtms_ecu.calibration.data import CHANNELS, Recording, read_recording, split_at_gaps
 from vtms_ecu.calibration.loop import run_loop
 from vtms_ecu.calibration.residuals import analyse
@@ -84,7 +85,8 @@ def calibrate_recordings(
         f"{', '.join(r.name for r in cal)}.\nSee report.json beside it.",
     )
     load_vehicle(vfile)  # what simulate and the daemon will read: fail here, not there
-    rep, preds = rp.build_report(setup, lr, cal, val, str(vfile))
+    agree = consistency(setup, lr.final, [*cal, *val], chans[0])
+    rep, preds = rp.build_report(setup, lr, cal, val, str(vfile), agree)
     base_preds = preds["baseline"]["calibration"] + preds["baseline"]["validation"]
     cap = cp.apply(setup.base, lr.baseline.values, setup.solid_cp).capacity_J_per_K
     _, series = analyse(base_preds, chans[0], cap)

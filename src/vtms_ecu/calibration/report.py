@@ -128,6 +128,7 @@ def build_report(
     cal: Sequence[Recording],
     val: Sequence[Recording],
     vehicle_file: str,
+    consistency: dict[str, Any] | None = None,
 ) -> tuple[dict[str, Any], dict[str, dict[str, list[ft.Prediction]]]]:
     file_m, file_p = role_metrics(setup, ft.Candidate(cp.defaults()), cal, val)
     base_m, base_p = role_metrics(setup, lr.baseline, cal, val)
@@ -177,6 +178,7 @@ def build_report(
             }
             for e in lr.final.effects
         ],
+        "recording_consistency": consistency,
         "vehicle_file": vehicle_file,
         "settings": {"dt_s": setup.dt_s, "grid_s": setup.spacing_s},
         "environment": environment(),
@@ -254,6 +256,7 @@ def write_markdown(path: Path, rep: dict[str, Any]) -> None:
                      f"{_num(t.get('ablated_calibration_rmse_K'))} | "
                      f"{_num(t.get('calibration_score'), '+.1f')} | {t.get('evidence') or ''} | "
                      f"{'yes' if t['accepted'] else ''} |")  # fmt: skip
+    lines += _consistency_lines(rep.get("recording_consistency"))
     lines += ["", "## Effects added", ""]
     if not rep["effects_added"]:
         lines.append("None: no candidate was significant on validation or calibration data.")
@@ -263,6 +266,29 @@ def write_markdown(path: Path, rep: dict[str, Any]) -> None:
                      f" {params}")  # fmt: skip
     lines += ["", "Plots: `measured_vs_model.png`, `residual_vs_suspects.png`.", ""]
     path.write_text("\n".join(lines), encoding="utf-8")
+
+
+def _consistency_lines(c: dict[str, Any] | None) -> list[str]:
+    if not c:
+        return []
+    lines = ["", "## Do the recordings agree?", "",
+             "Each recording's own heat-input scale, refitted on its warm-up with everything else "
+             "as calibrated (1: the calibrated model's heat), and the final model's RMSE / max "
+             "|error| on it [K] with the calibrated and with its own scale.", "",
+             "| recording | own scale | 1-sigma | calibrated | own scale | stands out |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
+    for r in c["recordings"]:
+        lines.append(f"| {r['recording']} | {_num(r['scale'])} | {_num(r['sigma'])} | "
+                     f"{_num(r['rmse_K'], '.2f')} / {_num(r['max_abs_K'], '.2f')} | "
+                     f"{_num(r['own_rmse_K'], '.2f')} / {_num(r['own_max_abs_K'], '.2f')} | "
+                     f"{'yes' if r['stands_out'] else ''} |")  # fmt: skip
+    if c["chi2_reduced"] is not None:
+        verdict = ("they disagree: no parameter set fits every one, the recordings that stand "
+                   "out differ in something the logged inputs do not carry"
+                   if c["disagree"] else "none stands out")  # fmt: skip
+        lines += ["", f"Median {c['median']:.3f}, reduced chi-square {c['chi2_reduced']:.1f} "
+                  f"(p = {c['p_value']:.2g}): {verdict}."]  # fmt: skip
+    return lines
 
 
 def plot_measured_vs_model(path: Path, preds: dict[str, dict[str, list[ft.Prediction]]]) -> None:

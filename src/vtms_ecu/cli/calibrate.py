@@ -113,5 +113,9 @@ def run(args: argparse.Namespace) -> int:
             )
     added = ", ".join(e["name"] for e in rep["effects_added"]) or "none"
     print(f"effects added: {added}")
+    agree = rep.get("recording_consistency") or {}
+    odd = [r["recording"] for r in agree.get("recordings", []) if r["stands_out"]]
+    if odd:
+        print(f"recordings whose warm-up heat stands out: {', '.join(odd)} (report.md)")
     print(f"wrote {args.out / 'report.json'}, {args.out / 'report.md'}, {rep['vehicle_file']}")
     return 0

@@ -1,0 +1,156 @@
+"""Do the recordings agree? The warm-up heat each one asks for, fitted on its own.
+
+One parameter set serves every recording of a calibration. When the recordings differ in
+something the logs do not carry (a cabin heater at full demand on some trips, an A/C's
+reheat, a low coolant level), no parameter set fits them all, and the validation error has a
+floor no effect of the logged inputs can lower. This check measures that floor.
+
+For each recording, the heat-input scale alone is refitted on its warm-up (the thesis's
+first stage: before the thermostat opens the coolant's rise is the heat balance of the
+engine's masses), every other parameter and effect held at the calibrated model's values.
+Its 1-sigma counts the residual's correlation time: a warm-up that is off for two minutes
+is off once, not twelve times. The scales' reduced chi-square about their weighted mean
+says whether they scatter beyond that; each recording's RMSE and max with its own scale
+say what the model reaches on it once its heat is known.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy import stats
+
+from vtms_ecu.calibration import fit as ft
+from vtms_ecu.calibration.data import Recording
+from vtms_ecu.model.linalg import FloatArray
+
+PARAMETER = "heat_input_scale"
+STAGE = "warmup"
+MAX_NFEV = 8
+# A recording stands out when its scale lies Z_LIMIT sigma and MIN_DEVIATION (relative) from
+# the median of all. The sigma counts noise only, not the model's structure: on the reference
+# plant with its true parameters, identical NEDC warm-ups at 5 degC agree to 0.05 % while a
+# WLTC at 15 degC asks for 4.5 % less heat (the plant's hose and sensor, which the model
+# lacks, weigh differently on another cycle), 25 sigma apart. Below MIN_DEVIATION the heat
+# maps' own accuracy between operating regions is the limit, whatever the statistics say.
+Z_LIMIT = 3.0
+MIN_DEVIATION = 0.1
+
+
+def correlation_samples(e: FloatArray) -> float:
+    """Samples per independent one in a residual: twice its autocorrelation's integral up
+    to the first zero crossing, at least one."""
+    e = np.asarray(e, dtype=np.float64)
+    e = e[np.isfinite(e)]
+    if e.size < 3:
+        return 1.0
+    e = e - float(np.mean(e))
+    ee = float(e @ e)
+    if ee <= 0.0:
+        return 1.0
+    acf = np.correlate(e, e, "full")[e.size - 1 :] / ee
+    first_zero = int(np.argmax(acf <= 0.0)) or acf.size
+    return max(2.0 * float(np.sum(acf[:first_zero])) - 1.0, 1.0)
+
+
+@dataclass(frozen=True)
+class RecordingHeat:
+    """One recording's own warm-up heat, relative to the calibrated model's."""
+
+    recording: str
+    scale: float | None  # own heat-input scale / the calibrated one; None: no warm-up in it
+    sigma: float | None  # 1-sigma of `scale`, the residual's correlation counted
+    rmse_K: float  # whole recording, calibrated model
+    max_abs_K: float
+    own_rmse_K: float  # whole recording, with its own scale
+    own_max_abs_K: float
+    stands_out: bool = False
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "recording": self.recording,
+            "scale": self.scale,
+            "sigma": self.sigma,
+            "rmse_K": self.rmse_K,
+            "max_abs_K": self.max_abs_K,
+            "own_rmse_K": self.own_rmse_K,
+            "own_max_abs_K": self.own_max_abs_K,
+            "stands_out": self.stands_out,
+        }
+
+
+def _errors(p: ft.Prediction, channel: str) -> tuple[float, float]:
+    e = p.model_K[channel] - p.recording.measured_K[channel]
+    e = e[np.isfinite(e)]
+    if e.size == 0:
+        return math.nan, math.nan
+    return float(np.sqrt(np.mean(e * e))), float(np.max(np.abs(e)))
+
+
+def recording_heat(
+    setup: ft.Setup, cand: ft.Candidate, rec: Recording, channel: str
+) -> RecordingHeat:
+    """Refit the heat-input scale on one recording's warm-up, the rest as `cand` has it."""
+    rmse, mx = _errors(ft.predict(setup, cand, rec), channel)
+    common = float(cand.values.get(PARAMETER, 1.0))
+    r = ft.fit(setup, [rec], STAGE, [PARAMETER], cand.values, cand.effects, max_nfev=MAX_NFEV)
+    if not r.fitted or r.fun is None or r.jac is None:
+        return RecordingHeat(rec.name, None, None, rmse, mx, rmse, mx)
+    own = float(r.values[PARAMETER])
+    sigma = r.uncertainty.get(PARAMETER, math.nan) * math.sqrt(correlation_samples(r.fun))
+    own_pred = ft.predict(setup, ft.Candidate(r.values, cand.effects), rec)
+    own_rmse, own_mx = _errors(own_pred, channel)
+    return RecordingHeat(rec.name, own / common, sigma / common, rmse, mx, own_rmse, own_mx)
+
+
+def consistency(
+    setup: ft.Setup, cand: ft.Candidate, recs: Sequence[Recording], channel: str
+) -> dict[str, Any]:
+    """Every recording's own warm-up heat and whether they scatter beyond their noise."""
+    rows = [recording_heat(setup, cand, r, channel) for r in recs]
+    if setup.progress:
+        setup.progress(f"consistency: {len(rows)} recordings refitted")
+    return summarise(rows)
+
+
+def summarise(rows: Sequence[RecordingHeat]) -> dict[str, Any]:
+    """The median of the scales, who stands out from it, and the chi-square of the scatter."""
+    ok = [r for r in rows if r.scale is not None and r.sigma is not None and r.sigma > 0.0]
+    out: dict[str, Any] = {
+        "parameter": PARAMETER,
+        "stage": STAGE,
+        "median": None,
+        "chi2_reduced": None,
+        "p_value": None,
+        "disagree": False,
+        "recordings": [r.as_dict() for r in rows],
+    }
+    if len(ok) < 2:
+        return out
+    s = np.array([r.scale for r in ok], dtype=np.float64)
+    sig = np.array([r.sigma for r in ok], dtype=np.float64)
+    median = float(np.median(s))
+    w = 1.0 / sig**2
+    mean = float(np.sum(w * s) / np.sum(w))
+    chi2 = float(np.sum(w * (s - mean) ** 2))
+    dof = len(ok) - 1
+    dev = np.abs(s - median)
+    out_names = {
+        r.recording
+        for r, d, g in zip(ok, dev, sig, strict=True)
+        if d > MIN_DEVIATION and d > Z_LIMIT * g
+    }
+    marked = [dataclasses.replace(r, stands_out=r.recording in out_names) for r in rows]
+    out.update(
+        median=median,
+        chi2_reduced=chi2 / dof,
+        p_value=float(stats.chi2.sf(chi2, dof)),
+        disagree=bool(out_names),
+        recordings=[r.as_dict() for r in marked],
+    )
+    return out

@@ -1,0 +1,85 @@
+"""Do the recordings agree: each recording's own warm-up heat against the calibrated model's."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vtms_ecu.calibration import consistency as cs
+from vtms_ecu.calibration import fit as ft
+from vtms_ecu.calibration import plant
+from vtms_ecu.calibration.matrix import plant_setup
+from vtms_ecu.model.effects import EFFECTS
+from vtms_ecu.vehicle import load_vehicle
+
+CH = "coolant_engine_out_degC"
+
+
+def test_correlation_samples_count_white_noise_once_and_a_slow_residual_many_times():
+    rng = np.random.default_rng(3)
+    white = rng.normal(size=20000)
+    assert 1.0 <= cs.correlation_samples(white) < 1.1
+    # AR(1) with phi 0.9: (1 + phi) / (1 - phi) = 19 samples per independent one. The sum up
+    # to the first zero of the estimated autocorrelation is noisy by about its square root
+    # over the record (sqrt(2 * 19 * 40 / 20000) ~ 9 %) and cut a little short: 25 %.
+    e = np.empty(20000)
+    e[0] = 0.0
+    for k in range(1, e.size):
+        e[k] = 0.9 * e[k - 1] + white[k]
+    assert cs.correlation_samples(e) == pytest.approx(19.0, rel=0.25)
+    assert cs.correlation_samples(np.full(50, 2.0)) == 1.0  # nothing varies: one sample each
+    assert cs.correlation_samples(np.array([1.0, np.nan])) == 1.0
+
+
+def _row(name, scale, sigma):
+    return cs.RecordingHeat(name, scale, sigma, 1.0, 2.0, 1.0, 2.0)
+
+
+def test_a_recording_stands_out_only_far_from_the_median_in_both_per_cent_and_sigma():
+    rows = [_row("a", 1.0, 0.02), _row("b", 1.02, 0.02), _row("c", 0.98, 0.02),
+            _row("far", 0.75, 0.02), _row("vague", 1.16, 0.1),
+            _row("warm", None, None)]  # fmt: skip
+    out = cs.summarise(rows)
+    flags = {r["recording"]: r["stands_out"] for r in out["recordings"]}
+    # 'far' is 25 % and 12 sigma off; 'vague' 15 % but 1.5 sigma; the warm restart has no
+    # warm-up to refit and is listed, not judged.
+    assert flags == {"a": False, "b": False, "c": False, "far": True, "vague": False, "warm": False}
+    assert out["disagree"] and out["median"] == pytest.approx(1.0)
+    assert out["p_value"] < 1e-6  # the chi-square of the scatter says the same
+    close = cs.summarise([_row("a", 1.0, 0.001), _row("b", 1.06, 0.001)])
+    assert not close["disagree"]  # 60 sigma apart, but 3 % from their median
+    assert close["chi2_reduced"] > 100.0
+    alone = cs.summarise([_row("a", 1.0, 0.02), _row("warm", None, None)])
+    assert alone["median"] is None and not alone["disagree"]
+
+
+@pytest.fixture(scope="module")
+def five_warm_ups():
+    """Five plant cold starts; on one of them the cabin heater ran, which no log says."""
+    v = load_vehicle()
+    heater = EFFECTS["cabin_heater"]((150.0,))
+    recs = [
+        plant.run_plant(v, "nedc", 5.0, (), seed=s, name=f"nedc{s}").recording for s in range(3)
+    ]
+    recs.append(plant.run_plant(v, "nedc", 5.0, (heater,), seed=7, name="heater").recording)
+    recs.append(plant.run_plant(v, "wltc", 15.0, (), seed=8, name="wltc").recording)
+    return plant_setup(v, dt_s=2.0), recs
+
+
+def test_the_trip_with_an_unlogged_heater_stands_out_and_fits_with_its_own_heat(five_warm_ups):
+    setup, recs = five_warm_ups
+    cand = ft.Candidate(dict(plant.TRUTH))  # the plant's own parameters, the heater unknown
+    out = cs.consistency(setup, cand, recs, CH)
+    rows = {r["recording"]: r for r in out["recordings"]}
+    assert [n for n, r in rows.items() if r["stands_out"]] == ["heater"]
+    assert out["disagree"]
+    # About 110 W/K of the heater's 150 at 5 degC, against some 2 kW of wall heat at NEDC load
+    # and 40-60 K coolant over ambient: roughly a fifth less heat reaches the coolant.
+    assert 0.7 < rows["heater"]["scale"] < 0.9
+    # Once its heat is known the model follows it: the max falls to well under half.
+    assert rows["heater"]["own_max_abs_K"] < 0.5 * rows["heater"]["max_abs_K"]
+    for name in ("nedc0", "nedc1", "nedc2", "wltc"):
+        assert abs(rows[name]["scale"] - out["median"]) < cs.MIN_DEVIATION
+    # Without it the rest agree, the other cycle and ambient included.
+    rest = cs.consistency(setup, cand, [r for r in recs if r.name != "heater"], CH)
+    assert not rest["disagree"]
