@@ -78,6 +78,10 @@ def test_the_trip_with_an_unlogged_heater_stands_out_and_fits_with_its_own_heat(
     assert 0.7 < rows["heater"]["scale"] < 0.9
     # Once its heat is known the model follows it: the max falls to well under half.
     assert rows["heater"]["own_max_abs_K"] < 0.5 * rows["heater"]["max_abs_K"]
+    # It warms up more than a minute later than the model thinks, within half a minute with
+    # its own heat (one grid step of the fit is 10 s).
+    assert rows["heater"]["warm_up_error_s"] < -60.0
+    assert abs(rows["heater"]["own_warm_up_error_s"]) < 30.0
     for name in ("nedc0", "nedc1", "nedc2", "wltc"):
         assert abs(rows[name]["scale"] - out["median"]) < cs.MIN_DEVIATION
     # Without it the rest agree, the other cycle and ambient included.

@@ -27,6 +27,7 @@ from scipy import stats
 
 from vtms_ecu.calibration import fit as ft
 from vtms_ecu.calibration.data import Recording
+from vtms_ecu.calibration.report import warm_up_times
 from vtms_ecu.model.linalg import FloatArray
 
 PARAMETER = "heat_input_scale"
@@ -69,6 +70,8 @@ class RecordingHeat:
     max_abs_K: float
     own_rmse_K: float  # whole recording, with its own scale
     own_max_abs_K: float
+    warm_up_error_s: float | None = None  # model - measured time to 80 degC, calibrated
+    own_warm_up_error_s: float | None = None  # the same with its own scale
     stands_out: bool = False
 
     def as_dict(self) -> dict[str, Any]:
@@ -80,32 +83,39 @@ class RecordingHeat:
             "max_abs_K": self.max_abs_K,
             "own_rmse_K": self.own_rmse_K,
             "own_max_abs_K": self.own_max_abs_K,
+            "warm_up_error_s": self.warm_up_error_s,
+            "own_warm_up_error_s": self.own_warm_up_error_s,
             "stands_out": self.stands_out,
         }
 
 
-def _errors(p: ft.Prediction, channel: str) -> tuple[float, float]:
+def _errors(p: ft.Prediction, channel: str) -> tuple[float, float, float | None]:
+    """RMSE, max |error| and the error of the time to 80 degC (None: no such time)."""
     e = p.model_K[channel] - p.recording.measured_K[channel]
     e = e[np.isfinite(e)]
+    timed = warm_up_times([p])
+    late = timed[0]["error_s"] if timed else None
     if e.size == 0:
-        return math.nan, math.nan
-    return float(np.sqrt(np.mean(e * e))), float(np.max(np.abs(e)))
+        return math.nan, math.nan, late
+    return float(np.sqrt(np.mean(e * e))), float(np.max(np.abs(e))), late
 
 
 def recording_heat(
     setup: ft.Setup, cand: ft.Candidate, rec: Recording, channel: str
 ) -> RecordingHeat:
     """Refit the heat-input scale on one recording's warm-up, the rest as `cand` has it."""
-    rmse, mx = _errors(ft.predict(setup, cand, rec), channel)
+    rmse, mx, late = _errors(ft.predict(setup, cand, rec), channel)
     common = float(cand.values.get(PARAMETER, 1.0))
     r = ft.fit(setup, [rec], STAGE, [PARAMETER], cand.values, cand.effects, max_nfev=MAX_NFEV)
     if not r.fitted or r.fun is None or r.jac is None:
-        return RecordingHeat(rec.name, None, None, rmse, mx, rmse, mx)
+        return RecordingHeat(rec.name, None, None, rmse, mx, rmse, mx, late, late)
     own = float(r.values[PARAMETER])
     sigma = r.uncertainty.get(PARAMETER, math.nan) * math.sqrt(correlation_samples(r.fun))
     own_pred = ft.predict(setup, ft.Candidate(r.values, cand.effects), rec)
-    own_rmse, own_mx = _errors(own_pred, channel)
-    return RecordingHeat(rec.name, own / common, sigma / common, rmse, mx, own_rmse, own_mx)
+    own_rmse, own_mx, own_late = _errors(own_pred, channel)
+    return RecordingHeat(
+        rec.name, own / common, sigma / common, rmse, mx, own_rmse, own_mx, late, own_late
+    )
 
 
 def consistency(

@@ -274,13 +274,17 @@ def _consistency_lines(c: dict[str, Any] | None) -> list[str]:
     lines = ["", "## Do the recordings agree?", "",
              "Each recording's own heat-input scale, refitted on its warm-up with everything else "
              "as calibrated (1: the calibrated model's heat), and the final model's RMSE / max "
-             "|error| on it [K] with the calibrated and with its own scale.", "",
-             "| recording | own scale | 1-sigma | calibrated | own scale | stands out |",
-             "|---|---|---|---|---|---|"]  # fmt: skip
+             "|error| on it [K] and the error of its time to 80 °C [s] with the calibrated "
+             "and with its own scale.", "",
+             "| recording | own scale | 1-sigma | calibrated | own scale | 80 °C: calibrated "
+             "| own scale | stands out |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in c["recordings"]:
         lines.append(f"| {r['recording']} | {_num(r['scale'])} | {_num(r['sigma'])} | "
                      f"{_num(r['rmse_K'], '.2f')} / {_num(r['max_abs_K'], '.2f')} | "
                      f"{_num(r['own_rmse_K'], '.2f')} / {_num(r['own_max_abs_K'], '.2f')} | "
+                     f"{_num(r.get('warm_up_error_s'), '+.0f')} | "
+                     f"{_num(r.get('own_warm_up_error_s'), '+.0f')} | "
                      f"{'yes' if r['stands_out'] else ''} |")  # fmt: skip
     if c["chi2_reduced"] is not None:
         verdict = ("they disagree: no parameter set fits every one, the recordings that stand "
