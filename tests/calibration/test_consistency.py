@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+import math
+
 import numpy as np
 import pytest
 
@@ -51,6 +54,10 @@ def test_a_recording_stands_out_only_far_from_the_median_in_both_per_cent_and_si
     assert close["chi2_reduced"] > 100.0
     alone = cs.summarise([_row("a", 1.0, 0.02), _row("warm", None, None)])
     assert alone["median"] is None and not alone["disagree"]
+    # A sigma the Jacobian could not give (a flat cost) is not judged, and not written as NaN.
+    flat = cs.summarise([_row("a", 1.0, 0.02), _row("b", 1.0, 0.02), _row("nan", 0.5, math.nan)])
+    assert not flat["disagree"] and flat["recordings"][2]["sigma"] is None
+    json.dumps(flat, allow_nan=False)
 
 
 @pytest.fixture(scope="module")

@@ -75,18 +75,10 @@ class RecordingHeat:
     stands_out: bool = False
 
     def as_dict(self) -> dict[str, Any]:
-        return {
-            "recording": self.recording,
-            "scale": self.scale,
-            "sigma": self.sigma,
-            "rmse_K": self.rmse_K,
-            "max_abs_K": self.max_abs_K,
-            "own_rmse_K": self.own_rmse_K,
-            "own_max_abs_K": self.own_max_abs_K,
-            "warm_up_error_s": self.warm_up_error_s,
-            "own_warm_up_error_s": self.own_warm_up_error_s,
-            "stands_out": self.stands_out,
-        }
+        """The figures as JSON takes them: what could not be measured is None, never NaN."""
+        out = dataclasses.asdict(self)
+        return {k: None if isinstance(v, float) and not math.isfinite(v) else v
+                for k, v in out.items()}  # fmt: skip
 
 
 def _errors(p: ft.Prediction, channel: str) -> tuple[float, float, float | None]:
