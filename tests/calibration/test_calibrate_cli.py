@@ -62,6 +62,9 @@ def test_calibrate_writes_report_plots_and_a_loadable_vehicle_file(tmp_path, cap
     assert [r["recording"] for r in agree["recordings"]] == [cal.stem, val.stem]
     for r in agree["recordings"]:
         assert r["scale"] > 0 and r["sigma"] > 0 and r["own_rmse_K"] > 0
+        assert r["stands_out"] is None  # of two, neither can be named
+    assert agree["judged"] == 2 and not agree["disagree"]  # the same plant on both trips
+    json.loads((out / "report.json").read_text(), parse_constant=pytest.fail)  # no NaN
     assert "## Do the recordings agree?" in (out / "report.md").read_text()
     # What the result's last bits depend on: numpy's vector code for this CPU among them.
     env = rep["environment"]

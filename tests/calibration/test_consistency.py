@@ -22,9 +22,9 @@ def test_correlation_samples_count_white_noise_once_and_a_slow_residual_many_tim
     rng = np.random.default_rng(3)
     white = rng.normal(size=20000)
     assert 1.0 <= cs.correlation_samples(white) < 1.1
-    # AR(1) with phi 0.9: (1 + phi) / (1 - phi) = 19 samples per independent one. The sum up
-    # to the first zero of the estimated autocorrelation is noisy by about its square root
-    # over the record (sqrt(2 * 19 * 40 / 20000) ~ 9 %) and cut a little short: 25 %.
+    # AR(1) with phi 0.9: (1 + phi) / (1 - phi) = 19 samples per independent one. Summed up
+    # to the first zero (about lag 40) the estimate's spread is sqrt(2 (2 * 40 + 1) / 20000)
+    # ~ 9 % (Sokal), and the cut-off shortens it a little: 25 %.
     e = np.empty(20000)
     e[0] = 0.0
     for k in range(1, e.size):
@@ -32,6 +32,14 @@ def test_correlation_samples_count_white_noise_once_and_a_slow_residual_many_tim
     assert cs.correlation_samples(e) == pytest.approx(19.0, rel=0.25)
     assert cs.correlation_samples(np.full(50, 2.0)) == 1.0  # nothing varies: one sample each
     assert cs.correlation_samples(np.array([1.0, np.nan])) == 1.0
+    # A warm-up's residual is one smooth bump: four to five independent samples however
+    # finely the grid cuts it.
+    for n in (30, 100):
+        bump = np.sin(np.linspace(0.0, np.pi, n))
+        assert 3.0 < n / cs.correlation_samples(bump) < 6.0
+    # On a short record the estimate runs low (80 samples of the AR(1) above: median 9 of
+    # 19); the floor is what the caller knows of the residual's time scale.
+    assert cs.correlation_samples(e[:80], floor=6.0) >= 6.0
 
 
 def _row(name, scale, sigma):
@@ -44,19 +52,25 @@ def test_a_recording_stands_out_only_far_from_the_median_in_both_per_cent_and_si
             _row("warm", None, None)]  # fmt: skip
     out = cs.summarise(rows)
     flags = {r["recording"]: r["stands_out"] for r in out["recordings"]}
-    # 'far' is 25 % and 12 sigma off; 'vague' 15 % but 1.5 sigma; the warm restart has no
+    # 'far' is 25 % and 12 sigma off; 'vague' 16 % but 1.6 sigma; the warm restart has no
     # warm-up to refit and is listed, not judged.
-    assert flags == {"a": False, "b": False, "c": False, "far": True, "vague": False, "warm": False}
-    assert out["disagree"] and out["median"] == pytest.approx(1.0)
-    assert out["p_value"] < 1e-6  # the chi-square of the scatter says the same
-    close = cs.summarise([_row("a", 1.0, 0.001), _row("b", 1.06, 0.001)])
-    assert not close["disagree"]  # 60 sigma apart, but 3 % from their median
-    assert close["chi2_reduced"] > 100.0
+    assert flags == {"a": False, "b": False, "c": False, "far": True, "vague": False, "warm": None}
+    assert out["disagree"] and out["judged"] == 5 and out["median"] == pytest.approx(1.0)
+    # The 10 % is of the median: at a median of 0.5, 0.07 off is 14 % and stands out.
+    low = cs.summarise([_row("a", 0.5, 0.005), _row("b", 0.51, 0.005), _row("c", 0.43, 0.005)])
+    assert [r["stands_out"] for r in low["recordings"]] == [False, False, True]
+    close = cs.summarise([_row("a", 1.0, 0.001), _row("b", 1.02, 0.001), _row("c", 1.06, 0.001)])
+    assert not close["disagree"]  # 40 sigma apart, but 4 % from their median
+    assert close["chi2_reduced"] > 100.0  # the scatter in sigma is a figure, not the test
+    # Of two, neither can be named; they disagree when their difference passes the same test.
+    pair = cs.summarise([_row("a", 1.0, 0.02), _row("b", 0.8, 0.02)])
+    assert pair["disagree"] and [r["stands_out"] for r in pair["recordings"]] == [None, None]
+    assert not cs.summarise([_row("a", 1.0, 0.05), _row("b", 0.85, 0.05)])["disagree"]  # 2 sigma
     alone = cs.summarise([_row("a", 1.0, 0.02), _row("warm", None, None)])
-    assert alone["median"] is None and not alone["disagree"]
-    # A sigma the Jacobian could not give (a flat cost) is not judged, and not written as NaN.
+    assert alone["median"] is None and not alone["disagree"] and alone["judged"] == 1
+    # A sigma that is not finite is not judged, and is not written as NaN.
     flat = cs.summarise([_row("a", 1.0, 0.02), _row("b", 1.0, 0.02), _row("nan", 0.5, math.nan)])
-    assert not flat["disagree"] and flat["recordings"][2]["sigma"] is None
+    assert flat["judged"] == 2 and flat["recordings"][2]["sigma"] is None
     json.dumps(flat, allow_nan=False)
 
 
@@ -80,9 +94,11 @@ def test_the_trip_with_an_unlogged_heater_stands_out_and_fits_with_its_own_heat(
     rows = {r["recording"]: r for r in out["recordings"]}
     assert [n for n, r in rows.items() if r["stands_out"]] == ["heater"]
     assert out["disagree"]
-    # About 110 W/K of the heater's 150 at 5 degC, against some 2 kW of wall heat at NEDC load
-    # and 40-60 K coolant over ambient: roughly a fifth less heat reaches the coolant.
+    # The heater (110 W/K of its 150 at 5 degC) takes some 4-6 kW at 40-60 K over ambient;
+    # the warm-up asked for 0.80 of the heat in the run that set this bound (+-0.1: another
+    # seed of the noise or another model step).
     assert 0.7 < rows["heater"]["scale"] < 0.9
+    assert not rows["heater"]["at_bound"]
     # Once its heat is known the model follows it: the max falls to well under half.
     assert rows["heater"]["own_max_abs_K"] < 0.5 * rows["heater"]["max_abs_K"]
     # It warms up more than a minute later than the model thinks, within half a minute with

@@ -16,7 +16,7 @@ from vtms_ecu.calibration.data import (
     recording_from_frame,
     split_at_gaps,
 )
-from vtms_ecu.calibration.report import warm_up_times
+from vtms_ecu.calibration.fit import warm_up_times
 from vtms_ecu.recordings import read_recording as read_table
 from vtms_ecu.vehicle import load_vehicle, reference_vehicle_path
 

@@ -23,11 +23,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy import stats
 
 from vtms_ecu.calibration import fit as ft
+from vtms_ecu.calibration import parameters as cp
 from vtms_ecu.calibration.data import Recording
-from vtms_ecu.calibration.report import warm_up_times
+from vtms_ecu.calibration.loop import CORRELATION_TIME_S
 from vtms_ecu.model.linalg import FloatArray
 
 PARAMETER = "heat_input_scale"
@@ -37,26 +37,28 @@ MAX_NFEV = 8
 # the median of all. The sigma counts noise only, not the model's structure: on the reference
 # plant with its true parameters, identical NEDC warm-ups at 5 degC agree to 0.05 % while a
 # WLTC at 15 degC asks for 4.5 % less heat (the plant's hose and sensor, which the model
-# lacks, weigh differently on another cycle), 25 sigma apart. Below MIN_DEVIATION the heat
+# lacks, weigh differently on another cycle), 5 sigma apart. Below MIN_DEVIATION the heat
 # maps' own accuracy between operating regions is the limit, whatever the statistics say.
 Z_LIMIT = 3.0
 MIN_DEVIATION = 0.1
+CHANNEL = "coolant_engine_out_degC"  # the warm-up is where this channel says it is
 
 
-def correlation_samples(e: FloatArray) -> float:
+def correlation_samples(e: FloatArray, floor: float = 1.0) -> float:
     """Samples per independent one in a residual: twice its autocorrelation's integral up
-    to the first zero crossing, at least one."""
+    to the first zero crossing less one, at least `floor`. On a short record the estimate
+    runs low (the mean taken out, the first zero comes early): callers give a floor."""
     e = np.asarray(e, dtype=np.float64)
     e = e[np.isfinite(e)]
     if e.size < 3:
-        return 1.0
+        return floor
     e = e - float(np.mean(e))
     ee = float(e @ e)
     if ee <= 0.0:
-        return 1.0
+        return floor
     acf = np.correlate(e, e, "full")[e.size - 1 :] / ee
     first_zero = int(np.argmax(acf <= 0.0)) or acf.size
-    return max(2.0 * float(np.sum(acf[:first_zero])) - 1.0, 1.0)
+    return max(2.0 * float(np.sum(acf[:first_zero])) - 1.0, floor, 1.0)
 
 
 @dataclass(frozen=True)
@@ -72,7 +74,8 @@ class RecordingHeat:
     own_max_abs_K: float
     warm_up_error_s: float | None = None  # model - measured time to 80 degC, calibrated
     own_warm_up_error_s: float | None = None  # the same with its own scale
-    stands_out: bool = False
+    at_bound: bool = False  # the own scale ended at its parameter's bound
+    stands_out: bool | None = None  # None: not judged (no warm-up, or one of two)
 
     def as_dict(self) -> dict[str, Any]:
         """The figures as JSON takes them: what could not be measured is None, never NaN."""
@@ -85,7 +88,7 @@ def _errors(p: ft.Prediction, channel: str) -> tuple[float, float, float | None]
     """RMSE, max |error| and the error of the time to 80 degC (None: no such time)."""
     e = p.model_K[channel] - p.recording.measured_K[channel]
     e = e[np.isfinite(e)]
-    timed = warm_up_times([p])
+    timed = ft.warm_up_times([p], channel)
     late = timed[0]["error_s"] if timed else None
     if e.size == 0:
         return math.nan, math.nan, late
@@ -102,16 +105,26 @@ def recording_heat(
     if not r.fitted or r.fun is None or r.jac is None:
         return RecordingHeat(rec.name, None, None, rmse, mx, rmse, mx, late, late)
     own = float(r.values[PARAMETER])
-    sigma = r.uncertainty.get(PARAMETER, math.nan) * math.sqrt(correlation_samples(r.fun))
     own_pred = ft.predict(setup, ft.Candidate(r.values, cand.effects), rec)
+    # The correlation time of the channel's residual on the fit's grid over the warm-up, at
+    # least the loop's (a minute): a smooth warm-up residual is one bump, not many samples.
+    tau = 1.0
+    for _, grid, masks, meas in ft.make_plan(setup, [rec], STAGE):
+        if channel in masks:
+            e = np.interp(grid, rec.trace.time_s, own_pred.model_K[channel]) - meas[channel]
+            tau = correlation_samples(e[masks[channel]], CORRELATION_TIME_S / setup.spacing_s)
+    sigma = r.uncertainty.get(PARAMETER, math.nan) * math.sqrt(tau)
     own_rmse, own_mx, own_late = _errors(own_pred, channel)
+    bound = cp.BY_NAME[PARAMETER]
+    at_bound = not bound.lo * (1 + 1e-6) < own < bound.hi * (1 - 1e-6)
     return RecordingHeat(
-        rec.name, own / common, sigma / common, rmse, mx, own_rmse, own_mx, late, own_late
-    )
+        rec.name, own / common, sigma / common, rmse, mx, own_rmse, own_mx, late, own_late,
+        at_bound,
+    )  # fmt: skip
 
 
 def consistency(
-    setup: ft.Setup, cand: ft.Candidate, recs: Sequence[Recording], channel: str
+    setup: ft.Setup, cand: ft.Candidate, recs: Sequence[Recording], channel: str = CHANNEL
 ) -> dict[str, Any]:
     """Every recording's own warm-up heat and whether they scatter beyond their noise."""
     rows = [recording_heat(setup, cand, r, channel) for r in recs]
@@ -121,14 +134,19 @@ def consistency(
 
 
 def summarise(rows: Sequence[RecordingHeat]) -> dict[str, Any]:
-    """The median of the scales, who stands out from it, and the chi-square of the scatter."""
+    """The median of the scales, who stands out from it, and the scatter in sigma.
+
+    `chi2_reduced` is the scatter about the weighted mean in units of the sigmas: noise
+    alone gives about one, different drive cycles on a correct model already far more (the
+    sigma leaves out the model's structure), so it is a figure, not the test.
+    """
     ok = [r for r in rows if r.scale is not None and r.sigma is not None and r.sigma > 0.0]
     out: dict[str, Any] = {
         "parameter": PARAMETER,
         "stage": STAGE,
+        "judged": len(ok),
         "median": None,
         "chi2_reduced": None,
-        "p_value": None,
         "disagree": False,
         "recordings": [r.as_dict() for r in rows],
     }
@@ -139,20 +157,21 @@ def summarise(rows: Sequence[RecordingHeat]) -> dict[str, Any]:
     median = float(np.median(s))
     w = 1.0 / sig**2
     mean = float(np.sum(w * s) / np.sum(w))
-    chi2 = float(np.sum(w * (s - mean) ** 2))
-    dof = len(ok) - 1
-    dev = np.abs(s - median)
-    out_names = {
-        r.recording
-        for r, d, g in zip(ok, dev, sig, strict=True)
-        if d > MIN_DEVIATION and d > Z_LIMIT * g
-    }
-    marked = [dataclasses.replace(r, stands_out=r.recording in out_names) for r in rows]
+    chi2 = float(np.sum(w * (s - mean) ** 2)) / (len(ok) - 1)
+    if len(ok) == 2:
+        diff = abs(float(s[1] - s[0]))
+        disagree = diff > MIN_DEVIATION * median and diff > Z_LIMIT * math.hypot(*sig)
+        flags: dict[str, bool | None] = {r.recording: None for r in ok}
+    else:
+        dev = np.abs(s - median)
+        far = (dev > MIN_DEVIATION * median) & (dev > Z_LIMIT * sig)
+        flags = {r.recording: bool(f) for r, f in zip(ok, far, strict=True)}
+        disagree = bool(far.any())
+    marked = [dataclasses.replace(r, stands_out=flags.get(r.recording)) for r in rows]
     out.update(
         median=median,
-        chi2_reduced=chi2 / dof,
-        p_value=float(stats.chi2.sf(chi2, dof)),
-        disagree=bool(out_names),
+        chi2_reduced=chi2,
+        disagree=bool(disagree),
         recordings=[r.as_dict() for r in marked],
     )
     return out

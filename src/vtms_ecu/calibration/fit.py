@@ -15,6 +15,7 @@ import logging
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -134,6 +135,34 @@ def time_to_K(time_s: FloatArray, temp_K: FloatArray, level_K: float) -> float |
     """Time from the start until a channel first reaches a level (None: never)."""
     hit = np.flatnonzero(np.asarray(temp_K) >= level_K)
     return float(time_s[hit[0]] - time_s[0]) if hit.size else None
+
+
+WARM_LEVEL_K = 273.15 + 80.0  # the warm-up's end that engineers time: 80 degC
+
+
+def warm_up_times(
+    preds: Sequence[Prediction], channel: str = "coolant_engine_out_degC"
+) -> list[dict[str, Any]]:
+    """Time to reach 80 degC on a channel, measured and model, per recording.
+
+    Recordings (or pieces after a logging gap) that start at or above 80 degC have no warm-up
+    to time and are left out, and so are those without the channel.
+    """
+    out = []
+    for p in preds:
+        if channel not in p.model_K or p.recording.initial_K >= WARM_LEVEL_K:
+            continue
+        t = p.recording.trace.time_s
+        measured = np.nan_to_num(p.recording.measured_K[channel], nan=0.0)
+        meas = time_to_K(t, measured, WARM_LEVEL_K)
+        model = time_to_K(t, p.model_K[channel], WARM_LEVEL_K)
+        out.append({
+            "recording": p.recording.name,
+            "measured_s": meas,
+            "model_s": model,
+            "error_s": None if meas is None or model is None else model - meas,
+        })  # fmt: skip
+    return out
 
 
 # --- the stages ------------------------------------------------------------------------------

@@ -10,6 +10,7 @@ from typing import Any
 from vtms_ecu.calibration import fit as ft
 from vtms_ecu.calibration import parameters as cp
 from vtms_ecu.calibration import report as rp
+from vtms_ecu.calibration.consistency import CHANNEL as CONSISTENCY_CHANNEL
 from vtms_ecu.calibration.consistency import consistency
 from vtms_ecu.calibration.data import CHANNELS, Recording, read_recording, split_at_gaps
 from vtms_ecu.calibration.loop import run_loop
@@ -85,7 +86,10 @@ def calibrate_recordings(
         f"{', '.join(r.name for r in cal)}.\nSee report.json beside it.",
     )
     load_vehicle(vfile)  # what simulate and the daemon will read: fail here, not there
-    agree = consistency(setup, lr.final, [*cal, *val], chans[0])
+    # Each recording once (the same file may calibrate and validate); only where the
+    # engine-out coolant says where the warm-up ends.
+    recs = list({r.name: r for r in [*cal, *val]}.values())
+    agree = consistency(setup, lr.final, recs) if chans[0] == CONSISTENCY_CHANNEL else None
     rep, preds = rp.build_report(setup, lr, cal, val, str(vfile), agree)
     base_preds = preds["baseline"]["calibration"] + preds["baseline"]["validation"]
     cap = cp.apply(setup.base, lr.baseline.values, setup.solid_cp).capacity_J_per_K

@@ -18,7 +18,6 @@ from vtms_ecu.calibration.data import Recording
 from vtms_ecu.calibration.loop import LoopResult
 
 ZERO_DEGC_K = 273.15
-WARM_LEVEL_K = ZERO_DEGC_K + 80.0
 
 
 def _round(x: Any) -> Any:
@@ -57,29 +56,6 @@ def per_recording(preds: dict[str, list[ft.Prediction]]) -> dict[str, dict[str, 
             while name in out[role]:  # two files of one stem from different folders
                 name += "'"
             out[role][name] = ft.metrics([p], sorted(p.model_K))
-    return out
-
-
-def warm_up_times(preds: Sequence[ft.Prediction]) -> list[dict[str, Any]]:
-    """Time to reach 80 degC at the engine outlet, measured and model, per recording.
-
-    Recordings (or pieces after a logging gap) that start at or above 80 degC have no warm-up
-    to time and are left out.
-    """
-    out = []
-    for p in preds:
-        ch = "coolant_engine_out_degC"
-        if ch not in p.model_K or p.recording.initial_K >= WARM_LEVEL_K:
-            continue
-        t = p.recording.trace.time_s
-        meas = ft.time_to_K(t, np.nan_to_num(p.recording.measured_K[ch], nan=0.0), WARM_LEVEL_K)
-        model = ft.time_to_K(t, p.model_K[ch], WARM_LEVEL_K)
-        out.append({
-            "recording": p.recording.name,
-            "measured_s": meas,
-            "model_s": model,
-            "error_s": None if meas is None or model is None else model - meas,
-        })  # fmt: skip
     return out
 
 
@@ -140,7 +116,7 @@ def build_report(
         "uncalibrated": {
             "metrics": file_m,
             "per_recording": per_recording(file_p),
-            "warm_up_80C": warm_up_times(file_p["validation"]),
+            "warm_up_80C": ft.warm_up_times(file_p["validation"]),
         },
         "baseline": {
             "parameters": lr.baseline.values,
@@ -154,7 +130,7 @@ def build_report(
             ],
             "metrics": base_m,
             "per_recording": per_recording(base_p),
-            "warm_up_80C": warm_up_times(base_p["validation"]),
+            "warm_up_80C": ft.warm_up_times(base_p["validation"]),
         },
         "final": {
             "parameters": {
@@ -164,7 +140,7 @@ def build_report(
             "uncertainty": final_fit.uncertainty if final_fit else {},
             "metrics": fin_m,
             "per_recording": per_recording(fin_p),
-            "warm_up_80C": warm_up_times(fin_p["validation"]),
+            "warm_up_80C": ft.warm_up_times(fin_p["validation"]),
         },
         "suspects": [s.as_dict() for s in lr.suspects[:15]],
         "effect_support": lr.support,
@@ -286,12 +262,14 @@ def _consistency_lines(c: dict[str, Any] | None) -> list[str]:
                      f"{_num(r.get('warm_up_error_s'), '+.0f')} | "
                      f"{_num(r.get('own_warm_up_error_s'), '+.0f')} | "
                      f"{'yes' if r['stands_out'] else ''} |")  # fmt: skip
-    if c["chi2_reduced"] is not None:
-        verdict = ("they disagree: no parameter set fits every one, the recordings that stand "
-                   "out differ in something the logged inputs do not carry"
-                   if c["disagree"] else "none stands out")  # fmt: skip
-        lines += ["", f"Median {c['median']:.3f}, reduced chi-square {c['chi2_reduced']:.1f} "
-                  f"(p = {c['p_value']:.2g}): {verdict}."]  # fmt: skip
+    if c["median"] is not None:
+        verdict = ("they disagree: no parameter set fits every one, they differ in something "
+                   "the logged inputs do not carry" if c["disagree"] else "they agree")  # fmt: skip
+        lines += ["", f"Judged {c['judged']} warm-ups (three or more name the one that stands "
+                  f"out): median {c['median']:.3f}, scatter {c['chi2_reduced']:.1f} sigma² "
+                  f"(the sigma counts noise, not the model's structure): {verdict}."]  # fmt: skip
+    else:
+        lines += ["", "Fewer than two recordings with a warm-up: nothing to compare."]
     return lines
 
 
