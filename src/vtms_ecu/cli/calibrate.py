@@ -117,5 +117,7 @@ def run(args: argparse.Namespace) -> int:
     odd = [r["recording"] for r in agree.get("recordings", []) if r["stands_out"]]
     if odd:
         print(f"recordings whose warm-up heat stands out: {', '.join(odd)} (report.md)")
+    elif agree.get("disagree"):
+        print("the two recordings ask for different warm-up heat (report.md)")
     print(f"wrote {args.out / 'report.json'}, {args.out / 'report.md'}, {rep['vehicle_file']}")
     return 0
