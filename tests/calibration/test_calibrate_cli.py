@@ -11,15 +11,16 @@ import pytest
 
 from vtms_ecu.calibration import plant
 from vtms_ecu.cli.main import main
+from vtms_ecu.model.effects import EFFECTS
 from vtms_ecu.vehicle import load_vehicle, reference_vehicle_path
 
 KEYS = ("channels", "datasets", "baseline", "final", "suspects", "effects_tested",
         "effects_added", "vehicle_file")  # fmt: skip
 
 
-def _write(tmp_path, vehicle, route, ambient, seed):
-    run = plant.run_plant(vehicle, route, ambient, (), seed)
-    path = tmp_path / f"{route}_{ambient:g}.csv"
+def _write(tmp_path, vehicle, route, ambient, seed, effects=(), name=None):
+    run = plant.run_plant(vehicle, route, ambient, effects, seed)
+    path = tmp_path / f"{name or f'{route}_{ambient:g}'}.csv"
     pd.DataFrame(run.recording.signals).to_csv(path, index=False)
     return path
 
@@ -79,6 +80,27 @@ def test_calibrate_writes_report_plots_and_a_loadable_vehicle_file(tmp_path, cap
     assert main(["simulate", "--vehicle", rep["vehicle_file"], "--cycle", "constant:50:60",
                  "--out", str(tmp_path / "sim")]) == 0  # fmt: skip
     assert "effects added" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_calibrate_names_the_trip_whose_warm_up_heat_stands_out(tmp_path, capsys):
+    """Three cold starts at 5 degC; on one the cabin heater ran, which the log does not say."""
+    vehicle = load_vehicle()
+    heater = (EFFECTS["cabin_heater"]((150.0,)),)
+    cal = [_write(tmp_path, vehicle, "nedc", 5.0, 1, name="a"),
+           _write(tmp_path, vehicle, "nedc", 5.0, 2, heater, name="heater")]  # fmt: skip
+    val = _write(tmp_path, vehicle, "nedc", 5.0, 3, name="c")
+    out = tmp_path / "out"
+    rc = main([
+        "calibrate", *map(str, cal), "--validate", str(val), "--vehicle",
+        str(reference_vehicle_path()), "--out", str(out), "--quick", "--effects", "sensor_lag",
+        "--rounds", "1", "--dt", "4", "--workers", "1",
+    ])  # fmt: skip
+    assert rc == 0
+    assert "warm-up heat stands out: heater (report.md)" in capsys.readouterr().out
+    agree = json.loads((out / "report.json").read_text())["recording_consistency"]
+    flags = {r["recording"]: r["stands_out"] for r in agree["recordings"]}
+    assert flags == {"a": False, "heater": True, "c": False}
 
 
 def test_calibrate_fails_with_one_error_line_on_a_bad_channel(tmp_path, capsys):
