@@ -72,7 +72,7 @@ def test_calibrate_writes_report_plots_and_a_loadable_vehicle_file(tmp_path, cap
     assert env["numpy"] == np.__version__ and env["python"] == platform.python_version()
     assert set(env["numpy_simd_dispatched"]) <= set(np._core._multiarray_umath.__cpu_dispatch__)
     assert f"numpy {np.__version__}" in (out / "report.md").read_text()
-    for png in ("measured_vs_model.png", "residual_vs_suspects.png"):
+    for png in ("measured_vs_model.png", "residual_vs_suspects.png", "recording_consistency.png"):
         assert (out / png).stat().st_size > 1000
     loaded = load_vehicle(rep["vehicle_file"])
     assert [e.name for e in loaded.thermal.effects] == [e["name"] for e in rep["effects_added"]]

@@ -145,6 +145,8 @@ def summarise(rows: Sequence[RecordingHeat]) -> dict[str, Any]:
         "parameter": PARAMETER,
         "stage": STAGE,
         "judged": len(ok),
+        "min_deviation": MIN_DEVIATION,
+        "z_limit": Z_LIMIT,
         "median": None,
         "chi2_reduced": None,
         "disagree": False,

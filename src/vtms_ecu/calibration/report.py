@@ -240,8 +240,16 @@ def write_markdown(path: Path, rep: dict[str, Any]) -> None:
         params = ", ".join(f"{k} = {v:.4g}" for k, v in e["parameters"].items())
         lines.append(f"- **{e['name']}** on {e['acts_on']} (uses {', '.join(e['depends_on'])}):"
                      f" {params}")  # fmt: skip
-    lines += ["", "Plots: `measured_vs_model.png`, `residual_vs_suspects.png`.", ""]
+    lines += ["", "Plots: `measured_vs_model.png`, `residual_vs_suspects.png`"
+              + (", `recording_consistency.png`" if _has_scales(rep.get("recording_consistency"))
+                 else "")
+              + ".", ""]  # fmt: skip
     path.write_text("\n".join(lines), encoding="utf-8")
+
+
+def _has_scales(c: dict[str, Any] | None) -> bool:
+    """A consistency check with at least one refitted recording: something to plot."""
+    return c is not None and any(r["scale"] is not None for r in c["recordings"])
 
 
 def _consistency_lines(c: dict[str, Any] | None) -> list[str]:
@@ -321,6 +329,35 @@ def plot_residual_vs_suspects(
     plt.close(fig)
 
 
+def plot_consistency(path: Path, c: dict[str, Any]) -> None:
+    """Each recording's own warm-up heat with its 1-sigma, the median and its 10 % band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in c["recordings"] if r["scale"] is not None]
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.9 * len(rows) + 2.0), 3.8))
+    x = np.arange(len(rows))
+    colour = ["tab:red" if r["stands_out"] else "tab:blue" for r in rows]
+    ax.errorbar(x, [r["scale"] for r in rows], yerr=[r["sigma"] or 0.0 for r in rows],
+                fmt="none", ecolor="0.4", capsize=3)  # fmt: skip
+    ax.scatter(x, [r["scale"] for r in rows], c=colour, zorder=3)
+    if c["median"] is not None:
+        m = c["median"]
+        ax.axhline(m, color="k", lw=1, label=f"median {m:.3f}")
+        d = c["min_deviation"]
+        ax.axhspan(m * (1 - d), m * (1 + d), color="0.85", label=f"{d:.0%} of the median")
+        ax.legend(fontsize=7)
+    ax.set_xticks(x, [r["recording"] for r in rows], rotation=30, ha="right", fontsize=7)
+    ax.set_ylabel("own heat-input scale / calibrated", fontsize=8)
+    ax.set_title("warm-up heat each recording asks for (red: stands out)", fontsize=9)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def write_all(out_dir: Path, rep: dict[str, Any], preds: Any, series: Any) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "report.json").write_text(json.dumps(rep, indent=2) + "\n", encoding="utf-8")
@@ -329,3 +366,5 @@ def write_all(out_dir: Path, rep: dict[str, Any], preds: Any, series: Any) -> No
     plot_residual_vs_suspects(
         out_dir / "residual_vs_suspects.png", series, [s["signal"] for s in rep["suspects"]]
     )
+    if _has_scales(rep.get("recording_consistency")):
+        plot_consistency(out_dir / "recording_consistency.png", rep["recording_consistency"])
