@@ -28,6 +28,7 @@ from vtms_ecu.calibration import fit as ft
 from vtms_ecu.calibration import parameters as cp
 from vtms_ecu.calibration.data import Recording
 from vtms_ecu.calibration.loop import CORRELATION_TIME_S
+from vtms_ecu.calibration.residuals import acf_sum
 from vtms_ecu.model.linalg import FloatArray
 
 PARAMETER = "heat_input_scale"
@@ -52,13 +53,7 @@ def correlation_samples(e: FloatArray, floor: float = 1.0) -> float:
     e = e[np.isfinite(e)]
     if e.size < 3:
         return floor
-    e = e - float(np.mean(e))
-    ee = float(e @ e)
-    if ee <= 0.0:
-        return floor
-    acf = np.correlate(e, e, "full")[e.size - 1 :] / ee
-    first_zero = int(np.argmax(acf <= 0.0)) or acf.size
-    return max(2.0 * float(np.sum(acf[:first_zero])) - 1.0, floor, 1.0)
+    return max(2.0 * acf_sum(e - float(np.mean(e))) - 1.0, floor, 1.0)
 
 
 @dataclass(frozen=True)

@@ -45,7 +45,7 @@ from vtms_ecu.calibration import fit as ft
 from vtms_ecu.calibration import parameters as cp
 from vtms_ecu.calibration.data import Recording
 from vtms_ecu.calibration.parallel import run_many
-from vtms_ecu.calibration.residuals import Suspect, analyse, effect_support
+from vtms_ecu.calibration.residuals import Suspect, acf_sum, analyse, effect_support
 from vtms_ecu.model.effects import EFFECTS, Effect
 from vtms_ecu.model.linalg import FloatArray
 
@@ -413,9 +413,7 @@ def n_effective(setup: ft.Setup, cand: ft.Candidate, val: Sequence[Recording], c
         if e.size < 3 or float(e @ e) <= 0.0:
             continue
         dt = float(np.median(np.diff(t[ok])))
-        acf = np.correlate(e, e, "full")[e.size - 1 :] / float(e @ e)
-        first_zero = int(np.argmax(acf <= 0.0)) or acf.size
-        corr_s.append(2.0 * float(np.sum(acf[:first_zero])) * dt)
+        corr_s.append(2.0 * acf_sum(e) * dt)
     corr = max(max(corr_s, default=0.0), CORRELATION_TIME_S)
     return max(total_s / corr, 2.0)
 

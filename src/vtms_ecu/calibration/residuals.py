@@ -40,6 +40,20 @@ class Suspect:
         }
 
 
+def acf_sum(e: FloatArray) -> float:
+    """The autocorrelation of a centred residual summed from lag 0 up to its first zero.
+
+    Twice it, less one, is the samples per independent one (the integrated correlation
+    time); nil residuals give 0.
+    """
+    ee = float(e @ e)
+    if e.size == 0 or ee <= 0.0:
+        return 0.0
+    acf = np.correlate(e, e, "full")[e.size - 1 :] / ee
+    first_zero = int(np.argmax(acf <= 0.0)) or acf.size
+    return float(np.sum(acf[:first_zero]))
+
+
 def _smooth(x: FloatArray, n: int) -> FloatArray:
     if n <= 1 or len(x) < n:
         return x
