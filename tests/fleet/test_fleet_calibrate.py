@@ -45,6 +45,13 @@ def test_fleet_fit_recovers_the_plant_and_adds_no_effect_for_noise(
     before = stored["baseline"]["metrics"]["validation"]["coolant_engine_out_degC"]["rmse_K"]
     assert after < 0.5 * before
     assert {s["signal"] for s in stored["suspects"]} >= {"vehicle_speed_kmh", "bmep_bar"}
+    # One plant behind every trip, the model itself with more heat: each one's own warm-up
+    # heat is the fitted one (0.1-0.2 % off in the run that set the bound; 1 % for the noise).
+    agree = stored["recording_consistency"]
+    assert [r["recording"] for r in agree["recordings"]] == ["trip_0000", "trip_0001", "trip_0002"]
+    assert agree["judged"] == 3 and not agree["disagree"]
+    for r in agree["recordings"]:
+        assert r["scale"] == pytest.approx(1.0, abs=0.01)
     refit = load_vehicle(stored["vehicle_file"])
     assert refit.thermal.heat_input.scale == pytest.approx(
         vehicle.thermal.heat_input.scale * fitted["heat_input_scale"]

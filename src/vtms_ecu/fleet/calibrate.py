@@ -29,6 +29,7 @@ import numpy as np
 
 from vtms_ecu.calibration import fit as cf
 from vtms_ecu.calibration import parameters as cp
+from vtms_ecu.calibration.consistency import recording_heat, summarise
 from vtms_ecu.calibration.residuals import analyse
 from vtms_ecu.calibration.vehicle_file import read_mapping, solid_cp, write_vehicle
 from vtms_ecu.fleet import fitting
@@ -64,6 +65,7 @@ class FleetCalibration:
     effects_tested: list[dict[str, object]] = field(default_factory=list)
     errors: pd.DataFrame | None = None
     evaluations: int = 0
+    consistency: dict[str, object] | None = None  # calibration.consistency.summarise
 
 
 def split(specs: list[RecordingSpec], validate_every: int = 3) -> tuple[list, list]:
@@ -180,6 +182,12 @@ def calibrate_fleet(
     everything = FleetProblem(client, [loaded[i] for i in (*cal_ids, *val_ids)], setup)
     result.errors = error_table(everything, cal_ids, val_ids, start, current.candidate)
     result.evaluations = cal.evaluations + val.evaluations + everything.evaluations
+    # Do the recordings agree? Each one's own warm-up heat, one task per recording.
+    heat = [
+        client.submit(recording_heat, setup, current.candidate, loaded[i], CHANNEL, pure=False)
+        for i in (*cal_ids, *val_ids)
+    ]
+    result.consistency = summarise(client.gather(heat))
     return result
 
 
@@ -266,6 +274,7 @@ def write_results(result: FleetCalibration, out: Path) -> dict[str, object]:
             }
             for e in final.candidate.effects
         ],
+        "recording_consistency": result.consistency,
         "vehicle_file": str(vehicle_file),
         "simulations": result.evaluations,
     }
