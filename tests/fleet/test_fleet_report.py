@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pandas as pd
 import pytest
 
+from vtms_ecu.calibration.consistency import RecordingHeat, summarise
 from vtms_ecu.cli.main import main
 from vtms_ecu.fleet.report import write_report
 
@@ -76,3 +78,24 @@ def test_fleet_command_replays_reruns_and_reports(
     assert (out / "report" / "report.md").is_file()
     assert main(["fleet", "replay", str(tmp_path / "none*.csv"), "--out", str(out)]) == 2
     assert "error: " in capsys.readouterr().err
+
+
+def test_report_names_the_recordings_whose_warm_up_heat_stands_out(tmp_path: Path) -> None:
+    rows = [RecordingHeat(n, s, 0.02, 1.0, 2.0, 1.0, 2.0) for n, s in
+            (("a", 1.0), ("b", 1.03), ("c", 0.7), ("d", 0.98))]  # fmt: skip
+    report = {
+        "effects_added": [],
+        "effects_tested": [],
+        "baseline": {"parameters": {}, "metrics": {}},
+        "final": {"parameters": {"heat_input_scale": 1.1}, "metrics": {}},
+        "suspects": [],
+        "recording_consistency": summarise(rows),
+    }
+    cal = tmp_path / "cal"
+    cal.mkdir()
+    (cal / "report.json").write_text(json.dumps(report))
+    pd.DataFrame({"recording": list("abcd"), "role": ["calibration"] * 4,
+                  "rmse_K_before": [2.0] * 4, "rmse_K_after": [1.0] * 4}).to_csv(
+        cal / "errors.csv", index=False)  # fmt: skip
+    text = write_report(_summary(), tmp_path / "r", cal).read_text()
+    assert "4 judged, median 0.990 of the fitted heat; standing out (1): c (0.70)." in text

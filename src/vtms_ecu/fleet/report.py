@@ -160,6 +160,22 @@ def _calibration_lines(report: dict, errors: pd.DataFrame) -> list[str]:  # type
             + ", ".join(f"{s['signal']} ({s['correlation']:+.2f})" for s in suspects),
             "",
         ]
+    agree = report.get("recording_consistency")
+    if agree and agree.get("median") is not None:
+        odd = [r for r in agree["recordings"] if r["stands_out"]]
+        lines.append(
+            f"Warm-up heat of each recording refitted alone: {agree['judged']} judged, median "
+            f"{agree['median']:.3f} of the fitted heat; "
+            + (
+                f"standing out ({len(odd)}): "
+                + ", ".join(f"{r['recording']} ({r['scale']:.2f})" for r in odd[:20])
+                + (", ..." if len(odd) > 20 else "")
+                if odd
+                else "none stands out"
+            )
+            + "."
+        )
+        lines.append("")
     lines += ["| role | RMSE before [K] | RMSE after [K] | max before [K] | max after [K] |"]
     lines += ["|---|---:|---:|---:|---:|"]
     for role in ("calibration", "validation"):
