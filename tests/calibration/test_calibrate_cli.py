@@ -50,6 +50,8 @@ def test_calibrate_writes_report_plots_and_a_loadable_vehicle_file(tmp_path, cap
         assert set(per) == {"calibration", "validation"}
         assert list(per["validation"]) == [val.stem]
         assert per["validation"][val.stem]["coolant_engine_out_degC"] == m
+    assert set(rep["final"]["at_bound"]) <= set(rep["final"]["parameters"])
+    assert "| at bound |" in (out / "report.md").read_text()
     assert {t["name"] for t in rep["effects_tested"]} == {"sensor_lag", "cabin_heater"}
     # Every candidate refitted says on which data it was significant, if on any; an added
     # effect was significant on one of them.

@@ -16,6 +16,7 @@ from vtms_ecu.calibration import fit as ft
 from vtms_ecu.calibration import parameters as cp
 from vtms_ecu.calibration.data import Recording
 from vtms_ecu.calibration.loop import LoopResult
+from vtms_ecu.model.effects import EFFECTS
 
 ZERO_DEGC_K = 273.15
 
@@ -98,6 +99,25 @@ def environment() -> dict[str, Any]:
     }
 
 
+def parameter_bounds(key: str) -> tuple[float, float]:
+    """The bounds of a calibration parameter or of an effect's ('effect.parameter')."""
+    if key in cp.BY_NAME:
+        return cp.BY_NAME[key].lo, cp.BY_NAME[key].hi
+    effect, _, name = key.partition(".")
+    par = next(p for p in EFFECTS[effect].parameters if p.name == name)
+    return par.lo, par.hi
+
+
+def at_bound(values: dict[str, float], rel: float = 1e-3) -> list[str]:
+    """The parameters within `rel` of their range's ends."""
+    out = []
+    for k, v in values.items():
+        lo, hi = parameter_bounds(k)
+        if min(v - lo, hi - v) <= rel * (hi - lo):
+            out.append(k)
+    return out
+
+
 def build_report(
     setup: ft.Setup,
     lr: LoopResult,
@@ -110,6 +130,10 @@ def build_report(
     base_m, base_p = role_metrics(setup, lr.baseline, cal, val)
     fin_m, fin_p = role_metrics(setup, lr.final, cal, val)
     final_fit = lr.final_fit
+    final_values = {
+        **lr.final.values,
+        **{f"{e.name}.{k}": v for e in lr.final.effects for k, v in e.as_dict().items()},
+    }
     report: dict[str, Any] = {
         "channels": list(setup.channels),
         "datasets": {"calibration": [r.name for r in cal], "validation": [r.name for r in val]},
@@ -133,11 +157,9 @@ def build_report(
             "warm_up_80C": ft.warm_up_times(base_p["validation"]),
         },
         "final": {
-            "parameters": {
-                **lr.final.values,
-                **{f"{e.name}.{k}": v for e in lr.final.effects for k, v in e.as_dict().items()},
-            },
+            "parameters": final_values,
             "uncertainty": final_fit.uncertainty if final_fit else {},
+            "at_bound": at_bound(final_values),
             "metrics": fin_m,
             "per_recording": per_recording(fin_p),
             "warm_up_80C": ft.warm_up_times(fin_p["validation"]),
@@ -206,13 +228,19 @@ def write_markdown(path: Path, rep: dict[str, Any]) -> None:
         items = [f"{w['recording']} {_num(w['measured_s'], '.0f')}/{_num(w['model_s'], '.0f')}"
                  for w in rep[part]["warm_up_80C"]]  # fmt: skip
         lines.append(f"- {part}: {', '.join(items)}")
-    lines += ["", "## Parameters", "", "| parameter | baseline | final | 1-sigma (final) |",
-              "|---|---|---|---|"]  # fmt: skip
+    lines += ["", "## Parameters", "",
+              "A value at its bound is where the data pushed it, not what they determine: "
+              "it may stand in for something the model lacks.", "",
+              "| parameter | baseline | final | 1-sigma (final) | bounds | at bound |",
+              "|---|---|---|---|---|---|"]  # fmt: skip
     unc = rep["final"]["uncertainty"]
+    at = set(rep["final"].get("at_bound", []))
     for k, v in rep["final"]["parameters"].items():
         b = rep["baseline"]["parameters"].get(k)
         bs = f"{b:.4g}" if isinstance(b, float) else "-"
-        lines.append(f"| {k} | {bs} | {v:.4g} | {unc.get(k, float('nan')):.2g} |")
+        lo, hi = parameter_bounds(k)
+        lines.append(f"| {k} | {bs} | {v:.4g} | {unc.get(k, float('nan')):.2g} | "
+                     f"{lo:.4g} ... {hi:.4g} | {'yes' if k in at else ''} |")  # fmt: skip
     lines += ["", "## Suspects (residual of the baseline vs signals)", "",
               "| signal | corr. residual | corr. implied heat flow |", "|---|---|---|"]  # fmt: skip
     for s in rep["suspects"][:10]:
