@@ -9,9 +9,12 @@ For each recording, the heat-input scale alone is refitted on its warm-up (the t
 first stage: before the thermostat opens the coolant's rise is the heat balance of the
 engine's masses), every other parameter and effect held at the calibrated model's values.
 Its 1-sigma counts the residual's correlation time: a warm-up that is off for two minutes
-is off once, not twelve times. The scales' reduced chi-square about their weighted mean
-says whether they scatter beyond that; each recording's RMSE and max with its own scale
-say what the model reaches on it once its heat is known.
+is off once, not twelve times. Of three or more cold starts, one stands out when its scale
+lies more than MIN_DEVIATION of the median and Z_LIMIT sigma from the median of all; of two,
+neither can be named, but they disagree by the same test on their difference. Recordings
+without a warm-up (warm restarts, pieces after a logging gap, held-out tails) are listed
+without a verdict. Each recording's RMSE, max and time to 80 degC with its own scale say
+what the model reaches on it once its heat is known.
 """
 
 from __future__ import annotations
