@@ -263,14 +263,12 @@ def test_validation_evidence_needs_the_minimum_gain():
 
 
 def test_the_report_marks_parameters_at_their_bounds():
-    from vtms_ecu.calibration.report import at_bound, parameter_bounds
-
-    assert parameter_bounds("heat_input_scale") == (0.3, 3.0)
-    assert parameter_bounds("cold_oil_friction.gain") == (0.0, 5.0)
+    assert cp.parameter_bounds("heat_input_scale") == (0.3, 3.0)
+    assert cp.parameter_bounds("cold_oil_friction.gain") == (0.0, 5.0)
     values = {"heat_input_scale": 3.0, "htc_coolant": 1.0, "thermostat_offset_K": -14.9,
               "cold_oil_friction.gain": 4.996, "sensor_lag.time_constant_s": 30.0}  # fmt: skip
     # Within a thousandth of the range: the Toyota's gain of 4.996 of 5 is at its bound.
-    assert at_bound(values) == ["heat_input_scale", "cold_oil_friction.gain"]
+    assert cp.at_bound(values) == ["heat_input_scale", "cold_oil_friction.gain"]
     # The tolerance is of each parameter's range: 0.1 K of the offset's 30 K is within 0.5 %.
-    assert at_bound(values, rel=5e-3) == [
+    assert cp.at_bound(values, rel=5e-3) == [
         "heat_input_scale", "thermostat_offset_K", "cold_oil_friction.gain"]  # fmt: skip

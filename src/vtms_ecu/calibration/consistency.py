@@ -84,13 +84,10 @@ class RecordingHeat:
 
 def _errors(p: ft.Prediction, channel: str) -> tuple[float, float, float | None]:
     """RMSE, max |error| and the error of the time to 80 degC (None: no such time)."""
-    e = p.model_K[channel] - p.recording.measured_K[channel]
-    e = e[np.isfinite(e)]
+    m = ft.metrics([p], [channel]).get(channel, {})
     timed = ft.warm_up_times([p], channel)
     late = timed[0]["error_s"] if timed else None
-    if e.size == 0:
-        return math.nan, math.nan, late
-    return float(np.sqrt(np.mean(e * e))), float(np.max(np.abs(e))), late
+    return m.get("rmse_K", math.nan), m.get("max_abs_K", math.nan), late
 
 
 def recording_heat(
@@ -113,11 +110,9 @@ def recording_heat(
             tau = correlation_samples(e[masks[channel]], CORRELATION_TIME_S / setup.spacing_s)
     sigma = r.uncertainty.get(PARAMETER, math.nan) * math.sqrt(tau)
     own_rmse, own_mx, own_late = _errors(own_pred, channel)
-    bound = cp.BY_NAME[PARAMETER]
-    at_bound = not bound.lo * (1 + 1e-6) < own < bound.hi * (1 - 1e-6)
     return RecordingHeat(
         rec.name, own / common, sigma / common, rmse, mx, own_rmse, own_mx, late, own_late,
-        at_bound,
+        bool(cp.at_bound({PARAMETER: own})),
     )  # fmt: skip
 
 

@@ -16,6 +16,7 @@ import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
+from vtms_ecu.model.effects import EFFECTS
 from vtms_ecu.model.params import (
     BLOCK_LINER,
     CRANKCASE,
@@ -120,3 +121,22 @@ def apply(
         thermostat=th,
         ambient_W_per_K=amb,
     )
+
+
+def parameter_bounds(key: str) -> tuple[float, float]:
+    """The bounds of a calibration parameter or of an effect's ('effect.parameter')."""
+    if key in BY_NAME:
+        return BY_NAME[key].lo, BY_NAME[key].hi
+    effect, _, name = key.partition(".")
+    par = next(p for p in EFFECTS[effect].parameters if p.name == name)
+    return par.lo, par.hi
+
+
+def at_bound(values: dict[str, float], rel: float = 1e-3) -> list[str]:
+    """The parameters within `rel` of their range's ends."""
+    out = []
+    for k, v in values.items():
+        lo, hi = parameter_bounds(k)
+        if min(v - lo, hi - v) <= rel * (hi - lo):
+            out.append(k)
+    return out

@@ -16,7 +16,6 @@ from vtms_ecu.calibration import fit as ft
 from vtms_ecu.calibration import parameters as cp
 from vtms_ecu.calibration.data import Recording
 from vtms_ecu.calibration.loop import LoopResult
-from vtms_ecu.model.effects import EFFECTS
 
 ZERO_DEGC_K = 273.15
 
@@ -99,25 +98,6 @@ def environment() -> dict[str, Any]:
     }
 
 
-def parameter_bounds(key: str) -> tuple[float, float]:
-    """The bounds of a calibration parameter or of an effect's ('effect.parameter')."""
-    if key in cp.BY_NAME:
-        return cp.BY_NAME[key].lo, cp.BY_NAME[key].hi
-    effect, _, name = key.partition(".")
-    par = next(p for p in EFFECTS[effect].parameters if p.name == name)
-    return par.lo, par.hi
-
-
-def at_bound(values: dict[str, float], rel: float = 1e-3) -> list[str]:
-    """The parameters within `rel` of their range's ends."""
-    out = []
-    for k, v in values.items():
-        lo, hi = parameter_bounds(k)
-        if min(v - lo, hi - v) <= rel * (hi - lo):
-            out.append(k)
-    return out
-
-
 def build_report(
     setup: ft.Setup,
     lr: LoopResult,
@@ -159,7 +139,7 @@ def build_report(
         "final": {
             "parameters": final_values,
             "uncertainty": final_fit.uncertainty if final_fit else {},
-            "at_bound": at_bound(final_values),
+            "at_bound": cp.at_bound(final_values),
             "metrics": fin_m,
             "per_recording": per_recording(fin_p),
             "warm_up_80C": ft.warm_up_times(fin_p["validation"]),
@@ -238,7 +218,7 @@ def write_markdown(path: Path, rep: dict[str, Any]) -> None:
     for k, v in rep["final"]["parameters"].items():
         b = rep["baseline"]["parameters"].get(k)
         bs = f"{b:.4g}" if isinstance(b, float) else "-"
-        lo, hi = parameter_bounds(k)
+        lo, hi = cp.parameter_bounds(k)
         lines.append(f"| {k} | {bs} | {v:.4g} | {unc.get(k, float('nan')):.2g} | "
                      f"{lo:.4g} ... {hi:.4g} | {'yes' if k in at else ''} |")  # fmt: skip
     lines += ["", "## Suspects (residual of the baseline vs signals)", "",

@@ -162,20 +162,15 @@ def _calibration_lines(report: dict, errors: pd.DataFrame) -> list[str]:  # type
         ]
     agree = report.get("recording_consistency")
     if agree and agree.get("median") is not None:
-        odd = [r for r in agree["recordings"] if r["stands_out"]]
-        lines.append(
+        odd = [f"{r['recording']} ({r['scale']:.2f})" for r in agree["recordings"]
+               if r["stands_out"]]  # fmt: skip
+        named = ", ".join(odd[:20]) + (", ..." if len(odd) > 20 else "")
+        verdict = f"standing out ({len(odd)}): {named}" if odd else "none stands out"
+        lines += [
             f"Warm-up heat of each recording refitted alone: {agree['judged']} judged, median "
-            f"{agree['median']:.3f} of the fitted heat; "
-            + (
-                f"standing out ({len(odd)}): "
-                + ", ".join(f"{r['recording']} ({r['scale']:.2f})" for r in odd[:20])
-                + (", ..." if len(odd) > 20 else "")
-                if odd
-                else "none stands out"
-            )
-            + "."
-        )
-        lines.append("")
+            f"{agree['median']:.3f} of the fitted heat; {verdict}.",
+            "",
+        ]
     lines += ["| role | RMSE before [K] | RMSE after [K] | max before [K] | max after [K] |"]
     lines += ["|---|---:|---:|---:|---:|"]
     for role in ("calibration", "validation"):
