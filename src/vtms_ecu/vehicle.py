@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
@@ -17,6 +17,7 @@ from vtms_ecu.model.driver import DrivelineParams
 from vtms_ecu.model.effects import parse_effects, with_effects
 from vtms_ecu.model.fields import Table
 from vtms_ecu.model.params import ThermalParams, thermal_params_from_mapping
+from vtms_ecu.model.uncertainty import Uncertainty, uncertainty_from_table
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -52,6 +53,7 @@ class Vehicle:
     driveline: DrivelineParams
     dt_s: float
     effects: tuple[dict[str, object], ...] = ()  # extensions added by calibration
+    uncertainty: Uncertainty = field(default_factory=Uncertainty.default)
 
 
 def reference_vehicle_path() -> Path:
@@ -108,6 +110,7 @@ def vehicle_from_mapping(
     if not isinstance(effects_raw, list) or not all(isinstance(x, dict) for x in effects_raw):
         raise ConfigError("effects: expected an array of tables [[effects]]")
     thermal = with_effects(thermal, parse_effects(effects_raw))  # model/effects.py
+    uncertainty = uncertainty_from_table(root.optional_table("uncertainty"))
     root.finish()
     return Vehicle(
         id=vid,
@@ -119,4 +122,5 @@ def vehicle_from_mapping(
         driveline=driveline,
         dt_s=dt_s,
         effects=tuple(effects_raw),
+        uncertainty=uncertainty,
     )
