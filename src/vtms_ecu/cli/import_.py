@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from vtms_ecu.recordings import LOG_FORMATS, PRESETS
+from vtms_ecu.recordings import LOG_FORMATS, PRESET_NAMES
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -17,7 +17,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         + ", ".join(sorted(LOG_FORMATS)),
     )
     p.add_argument("table", help="the measured table (CSV)")
-    p.add_argument("--preset", required=True, choices=sorted(PRESETS))
+    p.add_argument("--preset", required=True, choices=sorted(PRESET_NAMES))
     p.add_argument("--vehicle", help="vehicle file (default: the reference vehicle)")
     p.add_argument("--out", required=True, help="the CAN log to write")
     p.add_argument(
@@ -34,6 +34,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
 
 
 def run(args: argparse.Namespace) -> int:
+    from vtms_ecu.extras import require
+
+    require("offline", "vtms-ecu import")  # the measured tables are read with pandas
     from vtms_ecu.canio.dbc import load_database
     from vtms_ecu.recordings import import_recording
     from vtms_ecu.vehicle import load_vehicle

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -21,7 +22,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--vehicle", help="vehicle file (overrides the configuration)")
     p.add_argument("--dbc", help="DBC file (overrides the configuration)")
     p.add_argument("--state-file", help="start from this stored model state")
-    p.add_argument("--out", help="results table: .parquet or .csv (one row per publish tick)")
+    p.add_argument(
+        "--out",
+        help="results: .parquet, .csv (+ .meta.json beside it) or .mf4, one row per publish tick,"
+        " with units and the absolute start time",
+    )
     p.add_argument("--plot", help="write a plot of the results (PNG)")
     p.add_argument(
         "--tick-origin",
@@ -31,10 +36,42 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "(reproduces a recorded live run), else the first input frame",
     )
     p.add_argument("--to-bus", action="store_true", help="send the frames onto a bus instead")
-    p.add_argument("--interface", default="socketcan", help="python-can interface (--to-bus)")
-    p.add_argument("--channel", default="vcan0", help="bus channel (--to-bus)")
-    p.add_argument("--speed", type=float, default=1.0, help="time factor for --to-bus")
+    add_player_arguments(p)
     p.set_defaults(run=run)
+
+
+def add_player_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of --to-bus, named as python-can's can.player names them."""
+    g = p.add_argument_group("onto a bus (--to-bus), as python-can's can.player")
+    g.add_argument("-i", "--interface", default="socketcan", help="python-can interface")
+    g.add_argument("-c", "--channel", default="vcan0", help="bus channel")
+    g.add_argument("-b", "--bitrate", type=int, help="bit rate [bit/s]")
+    g.add_argument("--fd", action="store_true", help="open the bus as CAN FD")
+    g.add_argument("--data-bitrate", type=int, help="CAN FD data-phase bit rate [bit/s]")
+    g.add_argument(
+        "--bus-kwargs",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="more keyword arguments for can.Bus (e.g. app_name=CANalyzer serial=1234)",
+    )
+    g.add_argument("--speed", type=float, default=1.0, help="time factor (2: twice as fast)")
+    g.add_argument("-g", "--gap", type=float, default=0.0, help="least time between frames [s]")
+    g.add_argument("-s", "--skip", type=float, help="shorten pauses longer than this [s]")
+    g.add_argument(
+        "--ignore-timestamps",
+        action="store_true",
+        help="send frame after frame, --gap apart, whatever their times",
+    )
+    g.add_argument(
+        "--loop", type=int, default=1, metavar="N", help="play the logs N times (0: until stopped)"
+    )
+    g.add_argument(
+        "--log-channel",
+        action="append",
+        metavar="CH",
+        help="only frames of this channel of the log (repeatable; e.g. 1 or can0)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -43,6 +80,13 @@ def run(args: argparse.Namespace) -> int:
     if not args.out and not args.plot:
         print("error: give --out (and/or --plot), or --to-bus", file=sys.stderr)
         return 2
+    from vtms_ecu.extras import require
+
+    require("offline", "vtms-ecu replay --out/--plot")
+    if args.out:
+        from vtms_ecu.replay.results import result_format
+
+        result_format(args.out).require(f"vtms-ecu replay --out {args.out}")
     from tqdm import tqdm
 
     from vtms_ecu.config import load_config
@@ -62,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
 
         result = replay(args.logs, core, origin=args.tick_origin, progress=progress)
     if args.out:
-        write_table(result, args.out)
+        write_table(result, args.out, core.db)
     if args.plot:
         plot_result(result, args.plot, title=", ".join(args.logs))
     for line in result.read.problems[:10]:
@@ -85,17 +129,72 @@ def _restore(core: object, path: object) -> None:
     restore_from_file(core, path)  # type: ignore[arg-type]
 
 
+def _bus_kwargs(items: list[str]) -> dict[str, object]:
+    """``KEY=VALUE`` -> {KEY: VALUE}, VALUE as int, float, bool or string."""
+    from vtms_ecu.errors import ConfigError
+
+    out: dict[str, object] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--bus-kwargs: {item!r} is not KEY=VALUE")
+        value: object = text
+        for parse in (int, float):
+            try:
+                value = parse(text)
+                break
+            except ValueError:
+                pass
+        if text.lower() in ("true", "false"):
+            value = text.lower() == "true"
+        out[key] = value
+    return out
+
+
 def _to_bus(args: argparse.Namespace) -> int:
+    import itertools
+
     import can
 
-    from vtms_ecu.errors import ConfigError
-    from vtms_ecu.recordings.logformats import read_frames
-    from vtms_ecu.replay import play
+    from vtms_ecu.errors import ConfigError, DataError
+    from vtms_ecu.recordings.logformats import log_format, read_frames
+    from vtms_ecu.replay.pacing import PlayOptions, play
     from vtms_ecu.service.clock import MonotonicClock
 
+    if args.loop < 0:
+        raise ConfigError(f"--loop: {args.loop} is negative (0: until stopped)")
     try:
-        bus = can.Bus(interface=args.interface, channel=args.channel)
-    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        options = PlayOptions(
+            speed=args.speed,
+            gap_s=args.gap,
+            skip_s=args.skip,
+            ignore_timestamps=args.ignore_timestamps,
+        )
+    except ValueError as exc:
+        raise ConfigError(f"replay --to-bus: {exc}") from exc
+    kwargs = _bus_kwargs(args.bus_kwargs)
+    if args.bitrate is not None:
+        kwargs["bitrate"] = args.bitrate
+    if args.data_bitrate is not None:
+        kwargs["data_bitrate"] = args.data_bitrate
+    if args.fd:
+        kwargs["fd"] = True
+    passes = itertools.count() if args.loop == 0 else range(args.loop)
+    channels = None if not args.log_channel else {str(c) for c in args.log_channel}
+
+    def frames():  # type: ignore[no-untyped-def]
+        for _ in passes:
+            for frame in read_frames(args.logs):
+                if channels is None or str(frame.channel) in channels:
+                    yield frame
+
+    for path in args.logs:  # unknown formats, missing files and extras before the bus opens
+        log_format(path).require(f"reading {path}")
+        if not Path(path).is_file():
+            raise DataError(f"{path}: no such log file")
+    try:
+        bus = can.Bus(interface=args.interface, channel=args.channel, **kwargs)
+    except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
         raise ConfigError(f"cannot open bus {args.interface}:{args.channel} ({exc})") from exc
 
     def send(frame):  # type: ignore[no-untyped-def]
@@ -109,15 +208,15 @@ def _to_bus(args: argparse.Namespace) -> int:
         )
 
     try:
-        stats = play(read_frames(args.logs), send, MonotonicClock(), args.speed)
+        stats = play(frames(), send, MonotonicClock(), options=options)
     except KeyboardInterrupt:
         return 130
     finally:
         bus.shutdown()
     print(
-        f"sent {stats.frames} frames ({stats.send_errors} send errors) over "
-        f"{stats.wall_span_ns / 1e9:.3f} s for {stats.log_span_ns / 1e9:.3f} s of log at speed "
-        f"{args.speed:g} (drift {stats.drift * 100:+.3f} %, worst lateness "
+        f"sent {stats.frames} frames ({stats.send_errors} send errors) in {stats.passes} "
+        f"pass(es) over {stats.wall_span_ns / 1e9:.3f} s for {stats.log_span_ns / 1e9:.3f} s "
+        f"of log at speed {args.speed:g} (drift {stats.drift * 100:+.3f} %, worst lateness "
         f"{stats.max_late_ns / 1e6:.2f} ms)"
     )
     return 0

@@ -28,7 +28,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "--log-level",
         dest="service_log_level",
         choices=("debug", "info", "warning", "error"),
-        help="log level of the daemon (default: info)",
+        help="log level of the daemon (default: the global --log-level, else log_level of the "
+        "configuration, else info)",
     )
     p.add_argument("--state-file", type=Path, help="stored model state for warm starts")
     p.add_argument("--save-period", dest="save_period_s", type=float, help="[s] (default 10)")
@@ -83,7 +84,8 @@ def run(args: argparse.Namespace) -> int:
         "dbc": args.dbc,
         "vehicle": args.vehicle,
         "dt_s": args.dt_s,
-        "log_level": args.service_log_level,
+        # `vtms-ecu --log-level X run` and `vtms-ecu run --log-level X` are both the command line
+        "log_level": args.service_log_level or args.log_level,
         "state_file": args.state_file,
         "save_period_s": args.save_period_s,
     }

@@ -8,18 +8,22 @@
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from .frames import Frame, table_frames
-from .logformats import LOG_FORMATS, ReadStats, log_format, read_frames, write_log
-from .tables import GENERIC_COLUMNS, OPTIONAL_COLUMNS, PRESETS, read_recording
+if TYPE_CHECKING:
+    from .frames import Frame, table_frames
+    from .logformats import LOG_FORMATS, ReadStats, log_format, read_frames, write_log
+    from .tables import GENERIC_COLUMNS, OPTIONAL_COLUMNS, PRESETS, read_recording
 
 __all__ = [
     "GENERIC_COLUMNS",
     "LOG_FORMATS",
     "OPTIONAL_COLUMNS",
     "PRESETS",
+    "PRESET_NAMES",
     "Frame",
     "ImportSummary",
     "ReadStats",
@@ -30,6 +34,34 @@ __all__ = [
     "table_frames",
     "write_log",
 ]
+
+#: The names of :data:`PRESETS`, known without importing pandas (for the CLI's help).
+PRESET_NAMES: tuple[str, ...] = ("generic", "carobd", "kit-seat-leon")
+
+# Name -> submodule. Imported on first use, so that reading and writing CAN logs (the core
+# install) never imports pandas, which only the tables need (the offline extra).
+_LAZY = {
+    "Frame": "frames",
+    "table_frames": "frames",
+    "LOG_FORMATS": "logformats",
+    "ReadStats": "logformats",
+    "log_format": "logformats",
+    "read_frames": "logformats",
+    "write_log": "logformats",
+    "GENERIC_COLUMNS": "tables",
+    "OPTIONAL_COLUMNS": "tables",
+    "PRESETS": "tables",
+    "read_recording": "tables",
+}
+
+
+def __getattr__(name: str) -> object:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value
 
 
 @dataclass(frozen=True)
@@ -52,6 +84,10 @@ def import_recording(
     """Read ``table`` with ``preset``, synthesise the input frames, write the log ``out``."""
     from vtms_ecu.canio.dbc import load_database
     from vtms_ecu.vehicle import Vehicle
+
+    from .frames import table_frames
+    from .logformats import log_format, write_log
+    from .tables import read_recording
 
     out_path = Path(out)
     log_format(out_path)  # an unknown suffix fails before the work

@@ -12,15 +12,15 @@ a missing pump duty is sent as ``MechanicalPump``, a missing fan duty as 0 %.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
-import pandas as pd
-from cantools.database import Database
 
-from vtms_ecu.canio.codec import make_encoder
-from vtms_ecu.canio.dbc import COOLANT_PUMP_MECHANICAL, INPUT_MESSAGES
 from vtms_ecu.errors import DataError
+
+if TYPE_CHECKING:  # reading logs imports neither pandas nor cantools: only synthesis does
+    import pandas as pd
+    from cantools.database import Database
 
 __all__ = ["Frame", "table_frames"]
 
@@ -37,15 +37,17 @@ class Frame(NamedTuple):
     channel: int | str | None = None
 
 
+#: Fill value of CoolantPumpDuty without a column: the DBC's ``MechanicalPump`` (see below).
+_MECHANICAL = "MechanicalPump"
 # DBC signal -> (generic column, how to fill it when the column is absent)
-_SOURCES: dict[str, tuple[str, float | None]] = {
+_SOURCES: dict[str, tuple[str, float | str | None]] = {
     "EngineSpeed": ("engine_speed_rpm", None),
     "BMEP": ("bmep_bar", None),
     "EngineRunning": ("engine_running", None),
     "VehicleSpeed": ("vehicle_speed_kmh", None),
     "AmbientTemp": ("ambient_temp_degC", None),
     "CoolantTempEngineOut": ("coolant_engine_out_degC", None),
-    "CoolantPumpDuty": ("coolant_pump_duty_pct", COOLANT_PUMP_MECHANICAL),
+    "CoolantPumpDuty": ("coolant_pump_duty_pct", _MECHANICAL),
     "FanDuty": ("fan_duty_pct", 0.0),
 }
 _HELD = frozenset({"EngineRunning"})
@@ -66,6 +68,9 @@ def _sample(table: pd.DataFrame, column: str, t_s: np.ndarray, held: bool) -> np
 
 def table_frames(table: pd.DataFrame, db: Database, start_ns: int = 0) -> list[Frame]:
     """All input frames for ``table`` (generic column form), sorted by time (stable by ID)."""
+    from vtms_ecu.canio.codec import make_encoder
+    from vtms_ecu.canio.dbc import COOLANT_PUMP_MECHANICAL, INPUT_MESSAGES
+
     if "engine_running" not in table.columns:
         from .tables import RUNNING_MIN_RPM
 
@@ -89,7 +94,8 @@ def table_frames(table: pd.DataFrame, db: Database, start_ns: int = 0) -> list[F
                 values = _sample(table, column, t_s, signal_name in _HELD)
                 values = np.clip(values, signal.minimum, signal.maximum)
             elif default is not None:
-                values = np.full(len(t_s), default)
+                fill = COOLANT_PUMP_MECHANICAL if default == _MECHANICAL else float(default)
+                values = np.full(len(t_s), fill)
             else:
                 raise DataError(f"the table has no column {column} for {name}.{signal_name}")
             columns[signal_name] = values

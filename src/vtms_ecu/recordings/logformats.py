@@ -23,10 +23,10 @@ from collections import Counter
 from collections.abc import Callable, Collection, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import can
+from types import ModuleType
 
 from vtms_ecu.errors import DataError
+from vtms_ecu.extras import require
 
 from . import blf
 from .candump import read_candump
@@ -63,6 +63,21 @@ class LogFormat:
     suffix: str
     description: str
     read: Reader
+    #: The install extra this format needs (``.mf4``: asammdf), None for the core install.
+    extra: str | None = None
+
+    def require(self, purpose: str) -> None:
+        """MissingExtraError naming the extra when this format's optional module is missing."""
+        if self.extra is not None:
+            require(self.extra, purpose)
+
+
+def _can() -> ModuleType:
+    """python-can, imported on first use: the CLI's help never pays for it (nor for asammdf,
+    which python-can imports when installed, and pandas with it)."""
+    import can
+
+    return can
 
 
 def _open_text(path: Path) -> io.TextIOBase:
@@ -131,9 +146,10 @@ class _CheckedLines:
         self._f.close()
 
 
-def _python_can_reader(reader_class: type, text: bool, checked: bool = False) -> Reader:
+def _python_can_reader(reader_name: str, text: bool, checked: bool = False) -> Reader:
     def read(path: Path, ids: Collection[int] | None, stats: ReadStats) -> Iterator[Frame]:
         wanted = None if ids is None else frozenset(ids)
+        reader_class = getattr(_can(), reader_name)
         try:
             if text:
                 source: object = _open_text(path)
@@ -174,20 +190,20 @@ def _python_can_reader(reader_class: type, text: bool, checked: bool = False) ->
 
 
 def _mf4_reader() -> Reader:
-    return _python_can_reader(can.MF4Reader, text=False)
+    return _python_can_reader("MF4Reader", text=False)
 
 
 #: File suffix -> format. The CLI and :func:`read_frames` pick the reader by suffix.
 LOG_FORMATS: dict[str, LogFormat] = {
     ".log": LogFormat(".log", "candump -L log (can-utils)", _read_candump),
     ".blf": LogFormat(".blf", "Vector binary logging format", _read_blf),
-    ".asc": LogFormat(".asc", "Vector ASCII", _python_can_reader(can.ASCReader, text=True)),
-    ".trc": LogFormat(".trc", "PCAN-View trace", _python_can_reader(can.TRCReader, text=True)),
+    ".asc": LogFormat(".asc", "Vector ASCII", _python_can_reader("ASCReader", text=True)),
+    ".trc": LogFormat(".trc", "PCAN-View trace", _python_can_reader("TRCReader", text=True)),
     ".csv": LogFormat(
-        ".csv", "python-can CSV", _python_can_reader(can.CSVReader, text=True, checked=True)
+        ".csv", "python-can CSV", _python_can_reader("CSVReader", text=True, checked=True)
     ),
-    ".mf4": LogFormat(".mf4", "ASAM MDF 4 (needs asammdf)", _mf4_reader()),
-    ".db": LogFormat(".db", "python-can SQLite", _python_can_reader(can.SqliteReader, text=False)),
+    ".mf4": LogFormat(".mf4", "ASAM MDF 4 (needs asammdf)", _mf4_reader(), extra="mf4"),
+    ".db": LogFormat(".db", "python-can SQLite", _python_can_reader("SqliteReader", text=False)),
 }
 
 
@@ -220,9 +236,10 @@ def read_frames(
     stats = stats if stats is not None else ReadStats()
     files = [Path(p) for p in paths]
     formats = [log_format(p) for p in files]
-    for p in files:
+    for p, fmt in zip(files, formats, strict=True):
         if not p.is_file():
             raise DataError(f"{p}: no such log file")
+        fmt.require(f"reading {p}")
     last_ns: int | None = None
     gap_ns = int(GAP_WARN_S * NS_PER_S)
     for path, fmt in zip(files, formats, strict=True):
@@ -258,9 +275,12 @@ def read_frames(
 def write_log(path: str | Path, frames: Iterable[Frame], channel: int | str = 0) -> int:
     """Write frames with python-can's writer for the suffix of ``path``; the frame count."""
     p = Path(path)
-    if log_format(p).suffix == ".db":  # unknown suffix: DataError before a file is created
+    fmt = log_format(p)  # unknown suffix: DataError before a file is created
+    if fmt.suffix == ".db":
         # python-can's SqliteWriter writes from a thread and lost most frames of a fast burst.
         raise DataError(f"{p}: writing .db logs is not supported (reading is)")
+    fmt.require(f"writing {p}")
+    can = _can()
     n = 0
     try:
         with can.Logger(str(p)) as writer:

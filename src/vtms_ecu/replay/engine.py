@@ -55,6 +55,9 @@ class ReplayResult:
     ticks: int
     before_origin: int  # input frames older than the first tick, not fed
     timing_s: dict[str, float] = field(default_factory=dict)  # wall time by stage
+    #: Frame-clock time of the first row (time_s 0) [ns]: UTC since the epoch for logs that
+    #: carry absolute times (candump, BLF, ...), else the log's own time base.
+    start_ns: int | None = None
 
     @property
     def faults_seen(self) -> FaultFlag:
@@ -222,6 +225,7 @@ def replay_frames(
         duration_s=(next_ns - origin_ns) / _NS,  # type: ignore[operator]
         ticks=ticks,
         before_origin=before_origin,
+        start_ns=rows_t[0] if rows_t else None,
         timing_s={
             "read_s": cpu_total - t_rx - t_tick - t_pub,  # log reading and ID filtering
             "decode_s": t_rx,  # core.on_data: E2E, cantools decoding, SI, supervision

@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from vtms_ecu.canio.faults import FaultFlag
 from vtms_ecu.errors import DataError
+
+if TYPE_CHECKING:
+    from cantools.database import Database
 
 from .engine import ReplayResult
 
@@ -14,19 +18,12 @@ __all__ = ["plot_result", "summary_lines", "write_table"]
 _TEMPS = ("StagnantCoolantTemp", "ValveBridgeTemp", "CoolantTempEngineOutModel", "OilTempModel")
 
 
-def write_table(result: ReplayResult, path: str | Path) -> None:
-    """``.parquet`` (pyarrow) or ``.csv`` by the suffix of ``path``."""
-    p = Path(path)
-    suffix = p.suffix.lower()
-    try:
-        if suffix == ".parquet":
-            result.table.to_parquet(p, index=False)
-        elif suffix == ".csv":
-            result.table.to_csv(p, index=False)
-        else:
-            raise DataError(f"{p}: results are written as .parquet or .csv, not {suffix!r}")
-    except OSError as exc:
-        raise DataError(f"{p}: cannot write the results ({exc})") from exc
+def write_table(result: ReplayResult, path: str | Path, db: Database | None = None) -> None:
+    """``.parquet``, ``.csv`` or ``.mf4`` by the suffix of ``path``, with units and start time
+    (:mod:`vtms_ecu.replay.results`; ``db`` gives the units, the packaged DBC by default)."""
+    from .results import write_results
+
+    write_results(result, path, db)
 
 
 def summary_lines(result: ReplayResult) -> list[str]:
