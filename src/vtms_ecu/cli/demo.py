@@ -9,12 +9,13 @@ import threading
 
 from vtms_ecu.errors import ConfigError
 
-_QUALIFIER = {0: "valid", 1: "degraded", 2: "substitute", 3: "n/a"}
-_MODE = {0: "Init", 1: "Normal", 2: "Degraded", 3: "Fallback"}
 #: Plain (non-TTY) output: one line per this many simulated seconds.
 _PLAIN_EVERY_S = 60.0
 #: Live view: redraw about ten times per wall-clock second.
 _LIVE_REDRAWS_PER_S = 10.0
+#: Sparklines: the last 20 simulated minutes, one sample per 5 s.
+_HISTORY_S = 1200.0
+_HISTORY_PERIOD_S = 5.0
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -39,67 +40,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.set_defaults(run=run)
 
 
-def _status_text(status: dict[str, int]) -> tuple[str, str, str, str]:
-    mode = _MODE.get(status.get("ServiceMode", 0), "?")
-    q = tuple(
-        _QUALIFIER.get(status.get(name, 3), "?")
-        for name in (
-            "StagnantCoolantTempQual",
-            "ValveBridgeTempQual",
-            "CoolantTempEngineOutModelQual",
-        )
-    )
-    return mode, q[0], q[1], q[2]
-
-
-def _faults(status: dict[str, int]) -> str:
-    from vtms_ecu.canio.faults import FaultFlag
-
-    flags = FaultFlag(status.get("FaultFlags", 0))
-    return ",".join(f.name.lower() for f in FaultFlag if f & flags) or "none"
-
-
-def _live_lines(view, cycle: str, speed: float) -> list[str]:
-    mode, q_stag, q_vb, q_out = _status_text(view.status)
-    t = view.temps_degC
+def _vehicle_line(view) -> str:  # type: ignore[no-untyped-def]
     engine = f"{view.engine_speed_rpm:5.0f} rpm" if view.engine_running else "  off    "
-    return [
-        f"vtms-ecu demo  {cycle}  t = {view.t_s:6.0f} s  (x{speed:g})   mode {mode:<8s}",
-        f"  vehicle {view.vehicle_speed_kmh:6.1f} km/h   engine {engine}",
-        f"  coolant engine out   measured {view.coolant_measured_degC:6.1f} °C"
-        f"   model {t['CoolantTempEngineOutModel']:6.1f} °C  {q_out}",
-        f"  stagnant coolant (head jacket)     {t['StagnantCoolantTemp']:6.1f} °C  {q_stag}",
-        f"  valve bridge                       {t['ValveBridgeTemp']:6.1f} °C  {q_vb}",
-        f"  oil                                {t['OilTempModel']:6.1f} °C",
-        f"  faults {_faults(view.status):<40s} frames in {view.frames_rx}  out {view.frames_tx}",
-    ]
+    return (
+        f"vehicle {view.vehicle_speed_kmh:6.1f} km/h   engine {engine}   coolant measured "
+        f"{view.coolant_measured_degC:6.1f} degC"
+    )
 
 
-def _plain_line(view) -> str:
-    mode, q_stag, q_vb, q_out = _status_text(view.status)
-    t = view.temps_degC
+def _plain_prefix(view) -> str:  # type: ignore[no-untyped-def]
     return (
         f"t={view.t_s:6.0f}s v={view.vehicle_speed_kmh:5.1f}km/h "
-        f"coolant={view.coolant_measured_degC:5.1f} model={t['CoolantTempEngineOutModel']:5.1f} "
-        f"stagnant={t['StagnantCoolantTemp']:5.1f} valve_bridge={t['ValveBridgeTemp']:5.1f} "
-        f"oil={t['OilTempModel']:5.1f} degC mode={mode} qual={q_stag}/{q_vb}/{q_out}"
+        f"coolant_measured={view.coolant_measured_degC:5.1f}degC"
     )
-
-
-class _LiveView:
-    def __init__(self, cycle: str, speed: float) -> None:
-        self.cycle, self.speed = cycle, speed
-        self.height = 0
-
-    def __call__(self, view) -> None:
-        lines = _live_lines(view, self.cycle, self.speed)
-        out = sys.stdout
-        if self.height:
-            out.write(f"\x1b[{self.height}F")
-        for line in lines:
-            out.write("\x1b[2K" + line + "\n")
-        out.flush()
-        self.height = len(lines)
 
 
 def _print_summary(s) -> None:
@@ -146,25 +99,53 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--ambient: {args.ambient:g} outside [-50, 60] degC")
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration: {args.duration:g} is not a positive number of seconds")
+    from vtms_ecu.monitor import LiveScreen, OutputMonitor, plain_line, screen
+
+    db = load_database()
+    # The demo shows what the monitor shows (the same view of the bus, on simulated time).
+    monitor = OutputMonitor(db, history_s=_HISTORY_S, history_period_s=_HISTORY_PERIOD_S)
     live = sys.stdout.isatty() and not args.plain
-    if live:
-        view_every = max(args.speed, 1.0) / _LIVE_REDRAWS_PER_S if args.speed > 0 else 10.0
-        on_view = _LiveView(args.cycle, args.speed)
-    else:
-        view_every = _PLAIN_EVERY_S
-        on_view = lambda v: print(_plain_line(v), flush=True)  # noqa: E731
     stop = threading.Event()
     install_stop_handlers(stop)
-    summary = run_demo(
-        load_database(),
-        load_vehicle(args.vehicle),
-        cycle=args.cycle,
-        ambient_K=degc_to_K(args.ambient),
-        speed=args.speed,
-        duration_s=args.duration,
-        view_every_s=view_every,
-        on_view=on_view,
-        stop=stop,
-    )
+    options = {
+        "cycle": args.cycle,
+        "ambient_K": degc_to_K(args.ambient),
+        "speed": args.speed,
+        "duration_s": args.duration,
+        "stop": stop,
+        "on_output": monitor.feed,
+    }
+    if live:
+        view_every = max(args.speed, 1.0) / _LIVE_REDRAWS_PER_S if args.speed > 0 else 10.0
+        title = f"vtms-ecu demo  {args.cycle}  (x{args.speed:g})"
+        with LiveScreen() as screen_:
+
+            def on_view(view) -> None:  # type: ignore[no-untyped-def]
+                width, height = screen_.size()
+                header = [f"t = {view.t_s:6.0f} s   " + _vehicle_line(view)]
+                snap = monitor.snapshot(round(view.t_s * 1e9))
+                lines = screen(snap, width, height, title, header, screen_.log_lines())
+                screen_.draw(lines)
+
+            summary = run_demo(
+                db,
+                load_vehicle(args.vehicle),
+                view_every_s=view_every,
+                on_view=on_view,
+                **options,  # type: ignore[arg-type]
+            )
+    else:
+
+        def on_plain(view) -> None:  # type: ignore[no-untyped-def]
+            snap = monitor.snapshot(round(view.t_s * 1e9))
+            print(plain_line(snap, _plain_prefix(view)), flush=True)
+
+        summary = run_demo(
+            db,
+            load_vehicle(args.vehicle),
+            view_every_s=_PLAIN_EVERY_S,
+            on_view=on_plain,
+            **options,  # type: ignore[arg-type]
+        )
     _print_summary(summary)
     return 0

@@ -106,12 +106,16 @@ def run_demo(
     view_every_s: float = 1.0,
     on_view: Callable[[DemoView], None] | None = None,
     stop: threading.Event | None = None,
+    on_output: Callable[[int, bytes, int], None] | None = None,
+    channel: str | None = None,
 ) -> DemoSummary:
     """Drive ``cycle`` through the daemon on a virtual bus; returns the summary.
 
-    ``on_view`` is called every ``view_every_s`` simulated seconds with what is on the bus.
+    ``on_view`` is called every ``view_every_s`` simulated seconds with what is on the bus;
+    ``on_output(frame_id, data, t_ns)`` with every frame the daemon published, as received on
+    the vehicle's side (simulated time). ``channel``: the virtual channel (default: a new one).
     """
-    channel = f"vtms-demo-{next(_channels)}"
+    channel = channel or f"vtms-demo-{next(_channels)}"
     clock = FakeClock(on_advance=_Pacer(speed))
     stop = stop or threading.Event()
     sim = VehicleSim(db, vehicle, cycle, ambient_K, loop=False)
@@ -140,6 +144,8 @@ def run_demo(
             name = output_ids.get(msg.arbitration_id)
             if name is not None:
                 raw[name] = msg
+            if on_output is not None:
+                on_output(msg.arbitration_id, bytes(msg.data), clock.now_ns())
 
     def decoded(name: str) -> dict[str, float] | None:
         msg = raw.get(name)
