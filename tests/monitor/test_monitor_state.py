@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import cantools
@@ -135,7 +136,7 @@ def test_history_holds_the_last_minutes_one_sample_a_period(db) -> None:
     assert len(history) == 60
     # Sampled at each whole second from the frames before it: at 89 s the frame of 88.9 s.
     assert history[-1] == pytest.approx(20.0 + 88.9, abs=0.05)  # 0.1 K per bit
-    assert all(b > a for a, b in zip(history, history[1:], strict=False))
+    assert all(b > a for a, b in itertools.pairwise(history))
     line = sparkline(history, 30)
     assert line[0] == SPARK[0] and line[-1] == SPARK[-1]
     assert list(line) == sorted(line, key=SPARK.index)
