@@ -23,6 +23,7 @@ Fields
     log_level       debug | info | warning | error
     metrics         serve metrics (off by default)
     metrics_port    TCP port of the metrics endpoint
+    metrics_address IP address the metrics endpoint listens on (loopback by default)
 """
 
 from __future__ import annotations
@@ -68,6 +69,7 @@ class ServiceConfig:
     log_level: str = "info"
     metrics: bool = False
     metrics_port: int = 9108
+    metrics_address: str = "127.0.0.1"
     #: Field name -> where its value came from: "default", "file:PATH", "env:VTMS_X", "cli".
     sources: Mapping[str, str] = field(default_factory=dict, compare=False, repr=False)
 
@@ -142,6 +144,16 @@ def _path(raw: object, where: str) -> Path:
     return path
 
 
+def _ip_address(raw: object, where: str) -> str:
+    import ipaddress
+
+    text = _string(raw, where).strip()
+    try:
+        return str(ipaddress.ip_address(text))
+    except ValueError:
+        raise ValueError(f"{raw!r} is not an IPv4 or IPv6 address") from None
+
+
 def _log_level(raw: object, where: str) -> str:
     text = _string(raw, where).lower()
     if text not in LOG_LEVELS:
@@ -163,6 +175,7 @@ _PARSERS: dict[str, Callable[[object, str], Any]] = {
     "log_level": _log_level,
     "metrics": _bool,
     "metrics_port": _int_in(1, 65_535),
+    "metrics_address": _ip_address,
 }
 FIELDS: tuple[str, ...] = tuple(
     f.name for f in dataclasses.fields(ServiceConfig) if f.name != "sources"

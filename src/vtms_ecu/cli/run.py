@@ -108,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
     if config.metrics:  # imported only when on: otherwise no prometheus_client, no socket
         from vtms_ecu.service.metrics import attach_metrics
 
-        attach_metrics(daemon, config.metrics_port)
+        attach_metrics(daemon, config.metrics_port, config.metrics_address)
     until = None
     if args.duration is not None:
         until = clock.now_ns() + round(args.duration * 1e9)

@@ -128,6 +128,8 @@ class ServiceCore:
         self._last_tick_ns: int | None = None
         self._lag_ns = 0
         self._external_faults = FaultFlag(0)
+        self._published: dict[int, can.Message] = {}  # frame ID -> latest frame published
+        self._innovation_K = math.nan  # the observer's latest measured - predicted
         self._verdict: TickVerdict | None = None
         self._temps_K: dict[str, float] = {}
         self._start_hook: StartHook | None = None
@@ -183,7 +185,7 @@ class ServiceCore:
             verdict = self._start_hook.adjust(verdict)
         self._verdict = verdict
         self._temps_K = self._outputs.published_temps(self._state, verdict)
-        return self._outputs.due(
+        frames = self._outputs.due(
             t_ns,
             verdict,
             self._temps_K,
@@ -192,6 +194,25 @@ class ServiceCore:
             self._count,
             self._limiter,
         )
+        for frame in frames:
+            self._published[frame.arbitration_id] = frame
+        return frames
+
+    def published(self) -> tuple[can.Message, ...]:
+        """The latest frame of each output message, as published (for metrics and views,
+        which decode them with the DBC as any receiver would)."""
+        return tuple(self._published.values())
+
+    def observer_figures(self) -> dict[str, float]:
+        """The observer now: ``innovation_K`` (latest measured - predicted; NaN open loop),
+        ``heat_bias`` (estimated relative wall-heat error), ``updates`` and ``rejected``."""
+        obs = self._observer
+        return {
+            "innovation_K": self._innovation_K,
+            "heat_bias": float(obs.theta),
+            "updates": float(obs.updates),
+            "rejected": float(obs.rejected),
+        }
 
     def _start_model(self, verdict: TickVerdict, t_ns: int) -> None:
         self._count["model.start"] += 1
@@ -221,6 +242,7 @@ class ServiceCore:
             self._reinit(verdict, t_ns, f"step failed: {exc}")
             return self._supervisor.on_model(t_ns, _INVALID)
         self._count["model.steps"] += 1
+        self._innovation_K = float(observed.innovation_K)
         state, info = observed.state, observed.info
         temps = state.temps_K
         lo, hi = STATE_BOUNDS_K
