@@ -9,6 +9,7 @@ needs a missing one raises :class:`MissingExtraError`, which the CLI prints as o
 from __future__ import annotations
 
 import importlib.util
+import sys
 
 from vtms_ecu.errors import ConfigError
 
@@ -43,9 +44,18 @@ def extra_of(module: str) -> str | None:
     return None
 
 
+def _importable(name: str) -> bool:
+    if name in sys.modules:
+        return sys.modules[name] is not None  # None: import blocked
+    try:
+        return importlib.util.find_spec(name) is not None
+    except (ImportError, ValueError):
+        return False
+
+
 def missing_modules(extra: str) -> list[str]:
     """The modules of ``extra`` that cannot be imported here (found without importing them)."""
-    return [name for name in EXTRAS[extra] if importlib.util.find_spec(name) is None]
+    return [name for name in EXTRAS[extra] if not _importable(name)]
 
 
 def require(extra: str, purpose: str) -> None:

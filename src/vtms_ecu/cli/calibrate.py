@@ -41,7 +41,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="processes for the model runs (default: $VTMS_CALIBRATION_WORKERS, else every"
         " core; 1: this process only)",
     )
-    p.set_defaults(run=run)
+    p.set_defaults(run=run, requires=("offline",))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -9,6 +9,9 @@ from pathlib import Path
 
 from vtms_ecu.errors import ConfigError
 
+#: The install extras the fleet commands need (the report: no Dask).
+REQUIRES = ("offline", "parquet", "fleet")
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("fleet", help="replay and calibrate many recordings on a Dask cluster")
@@ -25,7 +28,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     )
     r.add_argument("--rerun", action="store_true", help="redo recordings already complete")
     _cluster(r)
-    r.set_defaults(run=run_replay)
+    r.set_defaults(run=run_replay, requires=REQUIRES)
 
     c = fleet.add_parser("calibrate", help="fit one vehicle file to many recordings")
     _inputs(c)
@@ -36,14 +39,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     c.add_argument("--effects", help="comma-separated candidate effects (default: the library)")
     c.add_argument("--max-nfev", type=int, default=12, help="residual evaluations per fit")
     _cluster(c)
-    c.set_defaults(run=run_calibrate)
+    c.set_defaults(run=run_calibrate, requires=REQUIRES)
 
     rp = fleet.add_parser("report", help="Markdown + PNG report of a fleet job")
     rp.add_argument("results", type=Path, help="folder of a `fleet replay` job")
     rp.add_argument("--calibration", type=Path, help="folder of a `fleet calibrate` run")
     rp.add_argument("--out", type=Path, help="report folder (default: RESULTS/report)")
     rp.add_argument("--title", default="")
-    rp.set_defaults(run=run_report)
+    rp.set_defaults(run=run_report, requires=REQUIRES[:2])
 
 
 def _inputs(p: argparse.ArgumentParser) -> None:

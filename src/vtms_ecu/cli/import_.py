@@ -30,13 +30,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="excess-air ratio for BMEP from air flow (default 1 petrol, 2 diesel)",
     )
     p.add_argument("--dbc", help="DBC file (default: the packaged vtms_ecu.dbc)")
-    p.set_defaults(run=run)
+    p.set_defaults(run=run, requires=("offline",))
 
 
 def run(args: argparse.Namespace) -> int:
-    from vtms_ecu.extras import require
-
-    require("offline", "vtms-ecu import")  # the measured tables are read with pandas
     from vtms_ecu.canio.dbc import load_database
     from vtms_ecu.recordings import import_recording
     from vtms_ecu.vehicle import load_vehicle

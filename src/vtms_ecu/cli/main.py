@@ -128,6 +128,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return 2
+        from vtms_ecu.extras import require
+
+        for extra in getattr(args, "requires", ()):  # a subcommand's install extras
+            require(extra, f"vtms-ecu {args.command}")
         return int(args.run(args))
     except VtmsError as exc:
         if debug:

@@ -27,7 +27,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="hybrid engine-off phases: as the vehicle file says, forced on, or off",
     )
     p.add_argument("--out", required=True, type=Path, help="output directory")
-    p.set_defaults(run=run)
+    p.set_defaults(run=run, requires=("offline",))
 
 
 def run(args: argparse.Namespace) -> int:
