@@ -75,6 +75,10 @@ def add_player_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from vtms_ecu.recordings.logformats import log_format
+
+    for path in args.logs:  # an unknown format or a missing extra before anything else
+        log_format(path).require(f"vtms-ecu replay {path}")
     if args.to_bus:
         return _to_bus(args)
     if not args.out and not args.plot:
@@ -157,7 +161,7 @@ def _to_bus(args: argparse.Namespace) -> int:
     import can
 
     from vtms_ecu.errors import ConfigError, DataError
-    from vtms_ecu.recordings.logformats import log_format, read_frames
+    from vtms_ecu.recordings.logformats import read_frames
     from vtms_ecu.replay.pacing import PlayOptions, play
     from vtms_ecu.service.clock import MonotonicClock
 
@@ -188,8 +192,7 @@ def _to_bus(args: argparse.Namespace) -> int:
                 if channels is None or str(frame.channel) in channels:
                     yield frame
 
-    for path in args.logs:  # unknown formats, missing files and extras before the bus opens
-        log_format(path).require(f"reading {path}")
+    for path in args.logs:  # missing files before the bus opens
         if not Path(path).is_file():
             raise DataError(f"{path}: no such log file")
     try:

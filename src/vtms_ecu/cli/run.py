@@ -91,6 +91,10 @@ def run(args: argparse.Namespace) -> int:
     }
     config = load_config(args.config, cli=cli)
     logging.getLogger().setLevel(config.log_level.upper())
+    if config.metrics:  # before the bus opens: a missing extra is a start-up error
+        from vtms_ecu.extras import require
+
+        require("metrics", "vtms-ecu run with metrics = true")
     stop = threading.Event()
     install_stop_handlers(stop)
     core = ServiceCore.from_config(config)
