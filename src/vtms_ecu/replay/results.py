@@ -99,7 +99,10 @@ def results_meta(result: ReplayResult, db: Database) -> ResultsMeta:
         units[column] = signal.unit or ""
         if signal.comment:
             comments[column] = str(signal.comment)
-        if signal.choices and not _is_bit_list(signal.choices):
+        # Value tables name raw values: they hold in DBC units for scale 1, offset 0 only (not
+        # CoolantPumpDuty's raw 255 "MechanicalPump" at 0.5 %/bit).
+        plain = signal.scale == 1 and signal.offset == 0
+        if signal.choices and plain and not _is_bit_list(signal.choices):
             tables[column] = {int(k): str(v) for k, v in signal.choices.items()}
     start = result.start_ns
     absolute = start is not None and start >= _EPOCH_2000_NS
@@ -151,7 +154,7 @@ def _write_mf4(result: ReplayResult, path: Path, meta: ResultsMeta) -> None:
         values = table[column].to_numpy()
         conversion = None
         vt = meta.value_tables.get(column)
-        if vt:
+        if vt and np.isfinite(values.astype(float)).all():  # NaN (no input yet): no text
             values = values.astype(np.int64)
             conversion = {f"val_{i}": k for i, k in enumerate(vt)}
             conversion.update({f"text_{i}": v.encode() for i, v in enumerate(vt.values())})
