@@ -16,6 +16,7 @@ BENCHMARKS: dict[str, str] = {
     "recordings": "vtms_ecu.replay.bench_recordings:run",
     "calibration": "vtms_ecu.calibration.bench:run",
     "fleet": "vtms_ecu.fleet.bench:run",
+    "install": "vtms_ecu.install_bench:run",
 }
 
 
