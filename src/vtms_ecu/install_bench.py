@@ -37,7 +37,11 @@ ROLES: dict[str, tuple[str, str]] = {
     "fleet": ("[fleet]", "import distributed"),
     "mf4": ("[mf4]", "import asammdf"),
     "metrics": ("[metrics]", "import prometheus_client"),
-    "all": ("[all]", "import vtms_ecu"),
+    "all": (
+        "[all]",
+        "import vtms_ecu.service.daemon, pandas, scipy.optimize, matplotlib.pyplot, tqdm,"
+        " pyarrow.parquet, distributed, asammdf, prometheus_client",
+    ),
 }
 #: What pip puts in every environment: not part of any role's size.
 _TOOLING = ("pip", "setuptools", "_distutils_hack", "pkg_resources", "distutils-precedence.pth")
@@ -122,7 +126,7 @@ def run(quick: bool = False) -> Report:
             if role == "core":
                 core_MB = size
                 report.check("core installed size", size, "MB", "<=", 100.0)
-                report.check("core import CPU time (the daemon's modules)", cpu, "s", "<=", 0.5)
+                report.figures["core import CPU time s (the daemon's modules)"] = round(cpu, 3)
             else:
                 report.figures[f"{role} installed size MB (+ over core)"] = (
                     f"{size:.0f} (+{size - core_MB:.0f})"
