@@ -25,6 +25,11 @@ def test_every_public_name_exists_and_is_documented(name) -> None:
         assert getattr(package, public) is not None
         assert re.search(rf"`{re.escape(public)}[`( ,]", section), f"{name}.{public} not in api.md"
     assert sorted(package.__all__) == sorted(set(package.__all__))
+    # A name that is also a submodule would be the function or the module depending on what
+    # was imported first.
+    folder = Path(package.__file__).parent
+    submodules = {p.stem for p in folder.glob("*.py")} | {p.name for p in folder.iterdir()}
+    assert not set(package.__all__) & submodules
 
 
 def test_playing_onto_a_bus_imports_no_pandas() -> None:

@@ -6,7 +6,8 @@ Public API (docs/api.md; the offline extra: scipy, pandas, matplotlib):
   vehicle file out) and :func:`calibrate_recordings` (the same from :class:`Recording` objects);
 * :func:`read_recording` (a table or CAN log -> :class:`Recording`), :func:`split_at_gaps`;
 * :data:`PARAMETERS` (what a calibration fits, with bounds) and :class:`CalParameter`;
-* :func:`consistency` (do the recordings agree on their heat?) and :class:`RecordingHeat`;
+* :class:`RecordingHeat`, one recording's own warm-up heat (the check itself is
+  ``vtms_ecu.calibration.consistency.consistency``: a submodule's name is never re-used here);
 * :func:`run_loop` -> :class:`LoopResult`, the effect loop itself.
 
 The names are imported on first use.
@@ -18,7 +19,7 @@ import importlib
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from .consistency import RecordingHeat, consistency
+    from .consistency import RecordingHeat
     from .data import Recording, read_recording, split_at_gaps
     from .loop import LoopResult, run_loop
     from .parameters import PARAMETERS, CalParameter
@@ -32,7 +33,6 @@ __all__ = [
     "RecordingHeat",
     "calibrate_files",
     "calibrate_recordings",
-    "consistency",
     "read_recording",
     "run_loop",
     "split_at_gaps",
@@ -40,7 +40,6 @@ __all__ = [
 
 _LAZY = {
     "RecordingHeat": "consistency",
-    "consistency": "consistency",
     "Recording": "data",
     "read_recording": "data",
     "split_at_gaps": "data",

@@ -5,7 +5,8 @@ Public API (docs/api.md):
 * :class:`Model` with :meth:`Model.step` (state in, state out, any dt), its :class:`Inputs`
   (SI boundary signals), :class:`State` and :class:`StepInfo`;
 * :class:`ThermalParams` (what a vehicle file holds) and :data:`NODES` (node names, in order);
-* :func:`simulate` over a :class:`Trace` -> :class:`SimResult`, :func:`summarize`;
+* :class:`Trace` (boundary signals over time), :class:`SimResult`, :func:`summarize`; the run
+  itself is ``vtms_ecu.model.simulate.simulate`` (a submodule's name is never re-used here);
 * :func:`drive` (a speed trace through the driver and driveline model) -> :class:`DriveTrace`;
 * :class:`Observer` (state correction from the coolant sensor) and :class:`ObserverParams`;
 * :class:`CoolDown` (the exact cool-down after key-off);
@@ -27,7 +28,7 @@ if TYPE_CHECKING:
     from .observer import Observer, ObserverParams
     from .params import NODES, ThermalParams
     from .simulate import Result as SimResult
-    from .simulate import Trace, simulate, summarize
+    from .simulate import Trace, summarize
 
 __all__ = [
     "EFFECTS",
@@ -45,7 +46,6 @@ __all__ = [
     "ThermalParams",
     "Trace",
     "drive",
-    "simulate",
     "summarize",
 ]
 
@@ -66,7 +66,6 @@ _LAZY: dict[str, tuple[str, str]] = {
     "ThermalParams": ("params", "ThermalParams"),
     "SimResult": ("simulate", "Result"),
     "Trace": ("simulate", "Trace"),
-    "simulate": ("simulate", "simulate"),
     "summarize": ("simulate", "summarize"),
 }
 
