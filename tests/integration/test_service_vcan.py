@@ -254,3 +254,37 @@ def test_daemon_on_a_can_fd_socket_publishes_classic_frames(bus_session) -> None
     frames = [line.split()[2] for line in out.splitlines()]
     assert len(frames) == 4
     assert all("##" not in f and len(f.split("#")[1]) == 16 for f in frames), frames
+
+
+def test_monitor_shows_the_running_daemon(bus_session) -> None:
+    # `vtms-ecu monitor` as a third process on the same bus (stdout a pipe: plain lines), a
+    # frame with a wrong CRC injected on the output ID by cansend: counted, never shown.
+    vehicle = Proc("vehicle", "--interface", "socketcan", "--channel", CHANNEL,
+                   "--cycle", "constant:90:3600")  # fmt: skip
+    daemon = None
+    try:
+        vehicle.wait_for("vehicle_started")
+        daemon = Proc("run", "--interface", "socketcan", "--channel", CHANNEL)
+        daemon.wait_for(" ready ")
+        monitor = subprocess.Popen(
+            [sys.executable, "-m", "vtms_ecu", "monitor", "--interface", "socketcan",
+             "--channel", CHANNEL, "--interval", "0.5", "--duration", "6"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(),
+        )  # fmt: skip
+        first = monitor.stdout.readline()  # its bus is open: the first line is out
+        subprocess.run(["cansend", CHANNEL, "300#00112233445566FF"], check=True, timeout=10)
+        out, err = monitor.communicate(timeout=60)
+        out = first + out
+        assert monitor.returncode == 0, err
+        assert daemon.stop() == 0
+    finally:
+        for proc in (daemon, vehicle):
+            if proc is not None:
+                proc.kill()
+    lines = [line for line in out.splitlines() if line.startswith("t=")]
+    assert len(lines) >= 4, out
+    last = lines[-1]
+    assert "mode=" in last and "mode=-" not in last, last  # the daemon's mode by its name
+    for name in ("StagnantCoolantTemp", "ValveBridgeTemp", "CoolantTempEngineOutModel"):
+        assert f"{name}=" in last and f"{name}=--" not in last, last
+    assert "rejected=1" in last, last
