@@ -1,10 +1,17 @@
-"""`vtms-ecu bench [SUITE] [--json]`: measure speed and memory against the targets."""
+"""`vtms-ecu bench [SUITE] [--json] [--write-docs FILE]`: measure against the targets.
+
+`--write-docs` also writes the report as the Markdown results file that the documentation
+includes (docs/measured/SUITE.md), with the command line and commit it comes from.
+"""
 
 from __future__ import annotations
 
 import argparse
 import importlib
 import json
+import os
+import shlex
+from pathlib import Path
 
 # Suite name -> "module:function"; the function takes quick: bool and returns a Report.
 BENCHMARKS: dict[str, str] = {
@@ -19,6 +26,15 @@ BENCHMARKS: dict[str, str] = {
     "install": "vtms_ecu.install_bench:run",
 }
 
+# Environment variables that change what a suite measures: a results file names those set.
+MEASURING_ENV = (
+    "VTMS_BENCH_MATRIX",
+    "VTMS_BENCH_RT_PRIORITY",
+    "VTMS_CALIBRATION_WORKERS",
+    "NPY_DISABLE_CPU_FEATURES",
+    "OPENBLAS_CORETYPE",
+)
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("bench", help="benchmarks: figures compared with their targets")
@@ -30,13 +46,33 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "--quick", action="store_true", help="shorter runs (a smoke test, not the figures)"
     )
     p.add_argument("--duration", type=float, help="run length [s] of timed suites (service: 600)")
+    p.add_argument(
+        "--write-docs",
+        type=Path,
+        metavar="FILE.md",
+        help="also write the figures as a Markdown results file (docs/measured/SUITE.md)",
+    )
     p.set_defaults(run=run)
+
+
+def command_line(args: argparse.Namespace) -> str:
+    """The command that reproduces this run, with the environment that changes it."""
+    env = [f"{k}={shlex.quote(os.environ[k])}" for k in MEASURING_ENV if k in os.environ]
+    words = ["vtms-ecu", "bench", args.suite]
+    if args.quick:
+        words.append("--quick")
+    if args.duration is not None:
+        words += ["--duration", f"{args.duration:g}"]
+    return " ".join([*env, *words])
 
 
 def run(args: argparse.Namespace) -> int:
     module, func = BENCHMARKS[args.suite].split(":")
     extra = {"duration_s": args.duration} if args.duration is not None else {}
     report = getattr(importlib.import_module(module), func)(args.quick, **extra)
+    if args.write_docs is not None:
+        args.write_docs.parent.mkdir(parents=True, exist_ok=True)
+        args.write_docs.write_text(report.to_markdown(command_line(args), args.write_docs))
     if args.json:
         print(json.dumps(report.as_dict()))
     else:
