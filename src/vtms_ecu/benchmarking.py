@@ -98,7 +98,7 @@ class Report:
             "|---|---:|---|---|",
         ]
         lines += [
-            f"| `{c.name}` | {_cell(c.value)} {c.unit} | {c.op} {c.target:g} |"
+            f"| `{c.name}` | {f'{_cell(c.value)} {c.unit}'.strip()} | {c.op} {c.target:g} |"
             f" {'pass' if c.passed else '**FAIL**'} |"
             for c in self.checks
         ]
