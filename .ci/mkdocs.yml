@@ -1,0 +1,48 @@
+# The documentation site: `mkdocs build --strict -f .ci/mkdocs.yml` (or `mkdocs serve -f ...`),
+# with `pip install '.[docs]'`. The pages are docs/*.md; docs/measured/*.md are the results files
+# that `vtms-ecu bench SUITE --write-docs docs/measured/SUITE.md` writes, included in the pages.
+# A new page: docs/<name>.md and one line under `nav` below.
+site_name: vtms_ecu
+site_description: Virtual ECU temperature sensors on SocketCAN
+docs_dir: ../docs
+site_dir: ../build/site
+theme:
+  name: mkdocs
+  navigation_depth: 3
+  highlightjs: false
+exclude_docs: |
+  measured/
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
+markdown_extensions:
+  - toc:
+      permalink: true
+  - tables
+  - admonition
+  - pymdownx.snippets:
+      base_path:
+        - !relative $docs_dir
+        - !relative $config_dir/..
+      check_paths: true
+nav:
+  - Home: index.md
+  - Test bench and HIL:
+      - Running on a CAN bus: running.md
+      - Deployment on a controller: deployment.md
+  - Controls developers:
+      - The CAN contract: can-contract.md
+      - Plausibility and fallback: supervision.md
+      - Warm start and the state file: warm-start.md
+  - Thermal and calibration:
+      - The model and its physics: model.md
+      - Import and replay: replay.md
+      - Calibration: calibration.md
+      - Fleet scale: fleet.md
+  - Reference:
+      - Architecture: architecture.md
+      - Nomenclature: nomenclature.md
+      - Benchmarks: benchmarks.md
+      - Tests: tests.md
