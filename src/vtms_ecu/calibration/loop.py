@@ -252,11 +252,9 @@ def profile_start(
     radiator may land on a spot of the rough hot phase that does not validate; `refit`
     then fits stage by stage from the current values).
 
-    A local refit from the start size alone stalls where the cost is rough: on the
-    reference plant a wider thermostat hysteresis (4 K) refitted from the library's 0.5 K
-    start stayed there (it moves the hot phase less than the band's own path dependence);
-    from this grid it starts at 5 K and validates at 0.48 K against 1.39 K. The grid costs
-    about PROFILE_NFEV Jacobians per size.
+    Why a grid: a local refit from the start size alone stalls where the cost is rough (an
+    effect that moves the hot phase less than the thermostat band's own path dependence never
+    leaves its start). The grid costs about PROFILE_NFEV Jacobians per size.
     """
     return profile(setup, cal, current, new, plan)[0]
 
@@ -295,35 +293,15 @@ def refit(
     new: Sequence[Effect],
     max_nfev: int,
 ) -> ft.Candidate:
-    """The current model with `new` effects added, re-fitted stage by stage.
+    """The current model with `new` effects added, re-fitted; the best of its candidates.
 
-    The warm-up and the thermostat stage re-fit their own base parameters together with the
-    parameters of all effects: an effect trades against the base parameters of the phase it
-    acts in, which the baseline has bent to mimic it (a sensor lag shows as a slow heat
-    transfer in the warm-up). Refitting a few parameters over the whole route leaves the bent
-    ones in place, and the whole route's residual is a poor guide: in the hot phase the
-    thermostat's hysteresis makes the trajectory so sensitive to the parameters (a relative
-    change of 1e-6 moves the outlet by 0.05 K, 1e-4 by 1 K) that its local slope is noise
-    and a fit there finds lucky spots that do not validate. The warm-up's residual is
-    smooth; the thermostat stage moves the opening curves as a whole. The hot stage's
-    parameters stay as the baseline fitted them. The refit starts from the best point of
-    `profile_start`'s coarse grid of the new effects' sizes.
-
-    Last comes a joint pass of every parameter (`ft.joint_fit`) from the profile's own quick
-    fit at that size. An effect that the baseline has spread over several base parameters
-    at once is only found by moving them together: on the reference plant's EGR data the
-    stages took the share to nil (the warm-up refit puts the EGR heat back into
-    heat_input_scale), while the joint pass from the profile's point took the calibration
-    RMSE from 0.74 to 0.39 K at a share of 3.1 % (the plant's 5 % in another form). From
-    the current base values at the same size it stalled at 0.71 K: the profile's quick fit
-    has already moved the radiator and the thermostat towards the effect. A joint pass can
-    also land on base values that validate well with an effect of next to no size; the
-    loop's own-gain test catches those where switching the effect off changes little, not
-    where it moves the level the thermostat's band holds in a hot stop-start (on the
-    plant's pair row a third effect of 3.5 W/K scored 0.35 K, 0.65 K switched off). The
-    null gets the same refit (its profile is the quick fit alone). The refit returns
-    whichever of its start, its stages' results and the joint pass fits the whole
-    calibration best: a stage fits its own part of the data and may trade the rest away.
+    From `profile`'s best grid size, the warm-up and thermostat stages (`REFIT_STAGES`) each
+    refit their own base parameters with every effect's parameters: an effect trades against
+    the base parameters of the phase it acts in, and the rough hot phase is a poor guide for
+    a fit. Then a joint pass of all parameters from the profile's quick fit finds an effect
+    the baseline has spread over several base parameters at once. Returns whichever of the
+    start, the stages' results and the joint pass fits the whole calibration best (a stage
+    fits its own part of the data and may trade the rest away). The null gets the same refit.
     """
     plan = ft.make_plan(setup, cal, "all")
     current, quick = profile(setup, cal, current, new, plan)
