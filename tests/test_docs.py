@@ -220,7 +220,7 @@ def test_the_cheap_examples_run(
     ]
     missing += [w for w in words if w.endswith(".csv") and not Path(w).exists()]
     if words[0] == "doctor":  # its exit codes say what this machine lacks (no can0 here)
-        assert code in range(9) and f"exit {code}" in out.out or code == 0, (example, out)
+        assert code in (0, *range(2, 9)) and out.out.strip(), (example, code, out)
     elif missing:  # an example file of the reader's (my_car.toml): one clear line, no traceback
         assert code == 2 and out.err.startswith("error: "), (example, out.err)
     else:
