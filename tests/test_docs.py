@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import importlib.util
 import io
 import re
@@ -118,14 +119,19 @@ def _segments(tokens: list[str]) -> list[list[str]]:
 EXAMPLES = [e for path in DOC_FILES for e in commands(path)]
 
 
-def parser_for(words: tuple[str, ...]) -> argparse.ArgumentParser:
-    """The real parser, built as `vtms-ecu WORDS` builds it (the chosen subcommand loaded)."""
-    previous = cli._ARGV
-    cli._ARGV = list(words)
+@functools.cache
+def full_parser() -> argparse.ArgumentParser:
+    """The real parser with every subcommand built in full (none chosen on the command line)."""
+    saved_argv, saved_chosen = sys.argv, getattr(cli, "_ARGV", None)
+    sys.argv = ["vtms-ecu"]
+    if hasattr(cli, "_ARGV"):
+        cli._ARGV = None  # the arguments of an earlier main() call would choose one
     try:
         return cli.build_parser()
     finally:
-        cli._ARGV = previous
+        sys.argv = saved_argv
+        if hasattr(cli, "_ARGV"):
+            cli._ARGV = saved_chosen
 
 
 def subparser(parser: argparse.ArgumentParser, path: list[str]) -> argparse.ArgumentParser:
@@ -144,8 +150,8 @@ def option_strings(parser: argparse.ArgumentParser) -> set[str]:
 
 def check_options(example: Example) -> None:
     words = list(example.words)
-    parser = subparser(parser_for(example.words), [w for w in words if not w.startswith("-")])
-    known = option_strings(parser) | option_strings(parser_for(example.words))
+    parser = subparser(full_parser(), [w for w in words if not w.startswith("-")])
+    known = option_strings(parser) | option_strings(full_parser())
     named = {m for w in words for m in re.findall(r"(?<![\w-])--?[a-z][a-z0-9-]*", w)}
     unknown = {o for o in named if o not in known}
     assert not unknown, f"{example}: no such option {sorted(unknown)}"
@@ -162,7 +168,7 @@ def test_every_example_parses_with_the_real_parser(example: Example) -> None:
     check_options(example)
     if example.synopsis:
         return
-    parser = parser_for(example.words)
+    parser = full_parser()
     stderr = io.StringIO()
     try:
         with contextlib.redirect_stderr(stderr), contextlib.redirect_stdout(io.StringIO()):
