@@ -1,6 +1,6 @@
 """`vtms-ecu bench calibration`: the whole calibration on three one-hour recordings.
 
-Target (issue 7): within 5 minutes on this machine, the effect loop included. The
+Target: within 5 minutes on the 2-core development machine, the effect loop included. The
 recordings are three one-hour trips of the reference plant (`calibration.plant`): always
 available and reproducible; two calibrate, one validates.
 

@@ -17,7 +17,7 @@ from vtms_ecu.calibration.loop import LoopResult, run_loop
 from vtms_ecu.vehicle import Vehicle
 
 CHANNEL = "coolant_engine_out_degC"
-WITHIN_K = 0.3  # of the no-effect calibration (issue 7)
+WITHIN_K = 0.3  # of the no-effect calibration's RMSE: the proof's pass criterion
 
 
 def plant_setup(vehicle: Vehicle, dt_s: float = 1.0) -> ft.Setup:

@@ -3,8 +3,8 @@
 The shell asks a clock three things: the time (``now_ns``), how long it may block on the bus
 before a deadline (``recv_timeout_s``), and to pass the time when there is nothing left to
 receive before a deadline (``idle_until``). A live clock blocks on the bus and sleeps; the fake
-clock never blocks: it jumps to the next scheduled event or to the deadline. Replay (issue 5)
-adds a clock driven by frame timestamps.
+clock never blocks: it jumps to the next scheduled event or to the deadline. Replay
+(`vtms_ecu.replay`) drives the service core by the frames' timestamps instead.
 """
 
 from __future__ import annotations
