@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from vtms_ecu.benchmarking import _cell, _commit_phrase
+from vtms_ecu.benchmarking import Report, _cell, _commit_phrase
 from vtms_ecu.cli.bench import BENCHMARKS, command_line
 from vtms_ecu.cli.main import build_parser, main
 from vtms_ecu.model_bench import QUICK_STEPS, TARGET_NEDC_S, TARGET_STEP_MEDIAN_US
@@ -103,3 +103,14 @@ def test_a_results_file_names_its_commit_and_the_environment_that_changes_it(
     monkeypatch.delenv("VTMS_CALIBRATION_WORKERS", raising=False)
     args = build_parser().parse_args(["bench", "calibration", "--quick"])
     assert command_line(args) == "VTMS_BENCH_MATRIX=1 vtms-ecu bench calibration --quick"
+
+
+def test_a_suite_without_targets_gets_no_empty_target_table() -> None:
+    report = Report("recordings")
+    report.figures["carobd_files"] = 12
+    report.figures["carobd_open_loop_error_rms_K"] = 13.0812
+    text = report.to_markdown("vtms-ecu bench recordings")
+    assert "| target |" not in text and "smoke run" not in text
+    assert (
+        "| `carobd_files` | 12 |" in text and "| `carobd_open_loop_error_rms_K` | 13.08 |" in text
+    )

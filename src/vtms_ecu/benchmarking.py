@@ -75,11 +75,12 @@ class Report:
             },
         }
 
-    def to_markdown(self, command: str, where: Path | None = None) -> str:
+    def to_markdown(self, command: str, where: Path | None = None, quick: bool = False) -> str:
         """The report as a Markdown results file: how it was measured, then two tables.
 
         `command` is the command line that produced it; `where` the file written, inside the
-        git checkout whose commit is named (left out outside a checkout).
+        git checkout whose commit is named (left out outside a checkout); `quick`: a smoke
+        run, said so.
         """
         machine = self.as_dict()["machine"]
         assert isinstance(machine, dict)
@@ -92,16 +93,15 @@ class Report:
             f"Measured with `{command}` on {when}{_commit_phrase(where)}: "
             f"{machine['cpus']} CPUs ({machine['processor']}), Python {machine['python']}, "
             f"1-minute load average {os.getloadavg()[0]:.1f} at the end"
-            + (" (a quick smoke run: not the figures)." if self.figures.get("quick") else "."),
-            "",
-            "| target | measured | required | verdict |",
-            "|---|---:|---|---|",
+            + (" (a quick smoke run: not the figures)." if quick else "."),
         ]
-        lines += [
-            f"| `{c.name}` | {f'{_cell(c.value)} {c.unit}'.strip()} | {c.op} {c.target:g} |"
-            f" {'pass' if c.passed else '**FAIL**'} |"
-            for c in self.checks
-        ]
+        if self.checks:
+            lines += ["", "| target | measured | required | verdict |", "|---|---:|---|---|"]
+            lines += [
+                f"| `{c.name}` | {f'{_cell(c.value)} {c.unit}'.strip()} | {c.op} {c.target:g} |"
+                f" {'pass' if c.passed else '**FAIL**'} |"
+                for c in self.checks
+            ]
         checked = {c.name for c in self.checks}
         rest = [(k, v) for k, v in self.figures.items() if k not in checked]
         if rest:

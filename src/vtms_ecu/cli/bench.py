@@ -72,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
     report = getattr(importlib.import_module(module), func)(args.quick, **extra)
     if args.write_docs is not None:
         args.write_docs.parent.mkdir(parents=True, exist_ok=True)
-        args.write_docs.write_text(report.to_markdown(command_line(args), args.write_docs))
+        text = report.to_markdown(command_line(args), args.write_docs, args.quick)
+        args.write_docs.write_text(text)
     if args.json:
         print(json.dumps(report.as_dict()))
     else:
