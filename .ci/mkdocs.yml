@@ -29,9 +29,12 @@ markdown_extensions:
       check_paths: true
 nav:
   - Home: index.md
+  - Install: install.md
   - Test bench and HIL:
       - Running on a CAN bus: running.md
+      - Watching the outputs: monitor.md
       - Deployment on a controller: deployment.md
+      - Metrics: metrics.md
   - Controls developers:
       - The CAN contract: can-contract.md
       - Plausibility and fallback: supervision.md
@@ -39,9 +42,11 @@ nav:
   - Thermal and calibration:
       - The model and its physics: model.md
       - Import and replay: replay.md
+      - Replay results: replay-output.md
       - Calibration: calibration.md
       - Fleet scale: fleet.md
   - Reference:
+      - Python API: api.md
       - Architecture: architecture.md
       - Nomenclature: nomenclature.md
       - Benchmarks: benchmarks.md

@@ -46,9 +46,10 @@ class Example:
         return f"{self.where}: vtms-ecu {' '.join(self.words)}"
 
 
-def code_blocks(text: str) -> list[tuple[int, list[str]]]:
-    """(first line number, lines) of every fenced or indented code block."""
-    blocks: list[tuple[int, list[str]]] = []
+def code_blocks(text: str) -> list[tuple[int, list[str], bool]]:
+    """(first line number, lines, is output) of every fenced or indented code block; a
+    ```text block shows output or a usage synopsis, never a command to run as it stands."""
+    blocks: list[tuple[int, list[str], bool]] = []
     lines = text.splitlines()
     i = 0
     while i < len(lines):
@@ -57,13 +58,13 @@ def code_blocks(text: str) -> list[tuple[int, list[str]]]:
             j = i + 1
             while j < len(lines) and not lines[j].lstrip().startswith("```"):
                 j += 1
-            blocks.append((i + 2, lines[i + 1 : j]))
+            blocks.append((i + 2, lines[i + 1 : j], line.strip() == "```text"))
             i = j + 1
         elif line.startswith("    ") and line.strip() and (i == 0 or not lines[i - 1].strip()):
             j = i
             while j < len(lines) and (lines[j].startswith("    ") or not lines[j].strip()):
                 j += 1
-            blocks.append((i + 1, [x[4:] for x in lines[i:j]]))
+            blocks.append((i + 1, [x[4:] for x in lines[i:j]], False))
             i = j
         else:
             i += 1
@@ -72,7 +73,7 @@ def code_blocks(text: str) -> list[tuple[int, list[str]]]:
 
 def commands(path: Path) -> list[Example]:
     out = []
-    for first, block in code_blocks(path.read_text(encoding="utf-8")):
+    for first, block, output in code_blocks(path.read_text(encoding="utf-8")):
         k = 0
         while k < len(block):
             number, line = first + k, block[k].strip()
@@ -85,6 +86,8 @@ def commands(path: Path) -> list[Example]:
             synopsis = line.startswith("vtms-ecu ") and bool(
                 re.search(r"\[|\.\.\.|\w\|\w| \| ", line)
             )
+            if output and not synopsis:  # a line of a command's output
+                continue
             if synopsis:  # its indented continuation lines belong to it
                 while k < len(block) and block[k].startswith("  ") and block[k].strip():
                     line += " " + block[k].strip()
@@ -102,7 +105,16 @@ def commands(path: Path) -> list[Example]:
 def _segments(tokens: list[str]) -> list[list[str]]:
     """The `vtms-ecu` invocations of a shell line, each without the program name."""
     found, current = [], []
+    redirect = False
     for token in [*tokens, ";"]:
+        if redirect:  # the target of a redirection
+            redirect = False
+            continue
+        if re.fullmatch(r"\d?(>>?|<)(&\d)?", token):
+            redirect = not token.endswith(("&1", "&2"))
+            continue
+        if re.fullmatch(r"\d?(>>?|<)\S+", token):  # 2>/dev/null
+            continue
         if token not in SHELL_OPERATORS:
             current.append(token)
             continue
