@@ -47,6 +47,9 @@ SUBCOMMANDS: dict[str, Subcommand] = {
     ),
     "fleet": Subcommand("fleet", "replay and calibrate many recordings on a Dask cluster"),
     "completion": Subcommand("completion", "print a shell completion script (bash, zsh, tcsh)"),
+    "sim": Subcommand(
+        "sim", "the independent test plant: measured tables with reference channels and truth"
+    ),
     # further subcommands: one line each
 }
 

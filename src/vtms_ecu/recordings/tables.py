@@ -14,6 +14,12 @@ The generic form (the columns of the ``generic`` preset, units in the names):
 ``coolant_engine_out_degC`` measured coolant temperature at the engine outlet (optional)
 ========================== =========================================================
 
+Reference channels (optional, ``generic`` only): ``valve_bridge_degC`` (thermocouple in the
+valve bridge), ``head_jacket_coolant_degC`` (thermocouple in the head-jacket coolant where it
+stagnates), ``oil_temp_degC``. They and any other numeric column of a generic table are passed
+through as read: never held across missing rows (a gap in a reference stays a gap) and never
+sent on CAN. Unknown non-numeric columns are dropped without error.
+
 A preset is a function ``(path, vehicle, options) -> DataFrame`` in :data:`PRESETS`. Column names
 are matched after normalisation (case, spaces, units in brackets or parentheses, mis-decoded
 degree signs are ignored) against a list of spellings that includes the misspellings found in
@@ -34,7 +40,13 @@ from vtms_ecu.vehicle import Vehicle
 
 from .airflow import air_flow_from_load, bmep_from_air_flow
 
-__all__ = ["GENERIC_COLUMNS", "OPTIONAL_COLUMNS", "PRESETS", "read_recording"]
+__all__ = [
+    "GENERIC_COLUMNS",
+    "OPTIONAL_COLUMNS",
+    "PRESETS",
+    "REFERENCE_COLUMNS",
+    "read_recording",
+]
 
 GENERIC_COLUMNS = (
     "time_s",
@@ -49,6 +61,8 @@ OPTIONAL_COLUMNS = (
     "fan_duty_pct",
     "coolant_engine_out_degC",
 )
+#: Measured temperatures of a bench to score or fit the model against (not model inputs).
+REFERENCE_COLUMNS = ("valve_bridge_degC", "head_jacket_coolant_degC", "oil_temp_degC")
 #: Below this engine speed the engine counts as stopped (starter speeds are ~200-300 rpm).
 RUNNING_MIN_RPM = 400.0
 #: carobd has no ambient sensor; its README gives 25-30 degC for the drives.
@@ -131,9 +145,12 @@ def _hold(df: pd.DataFrame) -> pd.DataFrame:
     return df.groupby(np.cumsum(gap), sort=False).ffill()
 
 
-def _finish(df: pd.DataFrame, path: Path) -> pd.DataFrame:
-    """Forward-fill sparse rows, drop the rows before every column has a value, sort by time."""
-    df = _hold(df)
+def _finish(df: pd.DataFrame, path: Path, passthrough: tuple[str, ...] = ()) -> pd.DataFrame:
+    """Forward-fill sparse rows, drop the rows before every column has a value, sort by time.
+
+    ``passthrough`` columns are kept as read (not held) after the generic ones."""
+    held = [c for c in df.columns if c not in passthrough]
+    df = pd.concat([_hold(df[held]), df[list(passthrough)]], axis=1)
     required = [c for c in GENERIC_COLUMNS if c in df.columns]
     df = df.dropna(subset=required).reset_index(drop=True)
     if len(df) < 2:
@@ -142,13 +159,23 @@ def _finish(df: pd.DataFrame, path: Path) -> pd.DataFrame:
     df["time_s"] = df["time_s"] - df["time_s"].iloc[0]
     if "engine_running" not in df.columns:
         df["engine_running"] = (df["engine_speed_rpm"] >= RUNNING_MIN_RPM).astype(float)
-    cols = [c for c in (*GENERIC_COLUMNS, *OPTIONAL_COLUMNS) if c in df.columns]
+    cols = [c for c in (*GENERIC_COLUMNS, *OPTIONAL_COLUMNS, *passthrough) if c in df.columns]
     return df.loc[:, cols].reset_index(drop=True)
 
 
 def _generic(path: Path, vehicle: Vehicle | None, options: Mapping[str, float]) -> pd.DataFrame:
-    wanted = {name: (name.lower(),) for name in (*GENERIC_COLUMNS, *OPTIONAL_COLUMNS)}
-    return _finish(_pick(_read_csv(path), path, wanted, OPTIONAL_COLUMNS), path)
+    names = (*GENERIC_COLUMNS, *OPTIONAL_COLUMNS, *REFERENCE_COLUMNS)
+    wanted = {name: (_norm(name),) for name in names}
+    raw = _read_csv(path)
+    df = _pick(raw, path, wanted, (*OPTIONAL_COLUMNS, *REFERENCE_COLUMNS))
+    known = {_norm(n) for n in names}
+    for column in raw.columns:  # other numeric columns: passed through under their own name
+        if _norm(column) not in known and str(column) not in df.columns:
+            values = pd.to_numeric(raw[column], errors="coerce")
+            if values.notna().any():
+                df[str(column)] = values
+    extra = tuple(c for c in df.columns if c not in (*GENERIC_COLUMNS, *OPTIONAL_COLUMNS))
+    return _finish(df, path, extra)
 
 
 def _bmep_bar(
