@@ -50,6 +50,10 @@ SUBCOMMANDS: dict[str, Subcommand] = {
     "sim": Subcommand(
         "sim", "the independent test plant: measured tables with reference channels and truth"
     ),
+    "accuracy": Subcommand(
+        "accuracy",
+        "score the published virtual temperatures against reference channels (and truth)",
+    ),
     # further subcommands: one line each
 }
 

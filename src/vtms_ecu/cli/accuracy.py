@@ -1,0 +1,102 @@
+"""`vtms-ecu accuracy TABLE... --vehicle FILE`: published temperatures against bench references."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser(
+        "accuracy",
+        help="score the published virtual temperatures against reference channels (and truth)",
+        description="Imports each TABLE with the generic preset, replays it through the "
+        "service core as the daemon runs it, and scores ValveBridgeTemp, StagnantCoolantTemp, "
+        "CoolantTempEngineOutModel and OilTempModel against the table's reference channels "
+        "(valve_bridge_degC, head_jacket_coolant_degC, oil_temp_degC, and --channel-map) and "
+        "against TABLE.truth.csv when it exists: RMSE, max, bias, share within 2 sigma (when "
+        "the service publishes sigma), per phase and qualifier. Flawed reference samples "
+        "(gaps, out of range, stuck, jumps, lag) are excluded and reported.",
+    )
+    p.add_argument("tables", nargs="+", metavar="TABLE")
+    p.add_argument("--vehicle", help="vehicle file (default: the reference vehicle)")
+    p.add_argument("--config", help="service configuration TOML (dbc, vehicle, dt_s)")
+    p.add_argument("--out", help="folder for accuracy.json and the plots")
+    p.add_argument(
+        "--channel-map",
+        action="append",
+        default=[],
+        metavar="COLUMN=OUTPUT",
+        help="score table COLUMN against published OUTPUT (repeatable)",
+    )
+    p.set_defaults(run=run)
+
+
+def _channel_map(specs: list[str]) -> dict[str, str]:
+    from vtms_ecu.accuracy import OUTPUTS
+    from vtms_ecu.errors import ConfigError
+
+    out: dict[str, str] = {}
+    for spec in specs:
+        column, sep, output = spec.partition("=")
+        if not sep or not column or output not in OUTPUTS:
+            raise ConfigError(f"--channel-map {spec!r}: COLUMN=OUTPUT, OUTPUT one of {OUTPUTS}")
+        out[column] = output
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from vtms_ecu.accuracy import evaluate_table
+    from vtms_ecu.accuracy.evaluate import TRUTH_SUFFIX
+    from vtms_ecu.accuracy.report import plot_route, table_lines, write_json
+    from vtms_ecu.config import load_config
+    from vtms_ecu.service.core import ServiceCore
+
+    mapping = _channel_map(args.channel_map)
+    # a truth file is read beside its table, not scored as a table (DIR/*.csv names both)
+    args.tables = [t for t in args.tables if not str(t).endswith(TRUTH_SUFFIX)]
+    config = load_config(args.config, cli={"vehicle": args.vehicle})
+    results = []
+    skipped = []
+    for table in tqdm(args.tables, unit="table", disable=None, leave=False, file=sys.stderr):
+        core = ServiceCore.from_config(config)  # a fresh service per table: a cold start
+        result = evaluate_table(table, core, mapping)
+        if result is None:
+            skipped.append(table)
+        else:
+            results.append(result)
+    for table in skipped:
+        print(f"warning: {table}: no reference channel and no truth file: not scored")
+    if not results:
+        print("error: no table with a reference channel or a truth file", file=sys.stderr)
+        return 2
+    for line in table_lines(results):
+        print(line)
+    sigma = any(any(r.summary["sigma_available"].values()) for r in results)  # type: ignore[attr-defined]
+    print(
+        "vs ref: against the table's reference channels (what a bench measures); vs truth: "
+        "against the plant's true temperatures. Ticks with qualifier 0-2, all phases; in2s "
+        "and V>3s need the published sigma"
+        + ("" if sigma else " (not published by this service: n/a)")
+        + "."
+    )
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        header = {
+            "command": "vtms-ecu accuracy " + " ".join(sys.argv[2:] if len(sys.argv) > 2 else []),
+            "vehicle": str(config.vehicle) if config.vehicle else "packaged reference vehicle",
+            "scored_against": {
+                "reference": "the table's measured reference channels",
+                "truth": "the <table>.truth.csv beside the table (true temperatures)",
+            },
+        }
+        write_json(results, out / "accuracy.json", header)
+        for r in results:
+            plot_route(r, out / f"{r.name}.png")
+        print(f"accuracy.json and {len(results)} plot(s) in {out}")
+    return 0
