@@ -17,6 +17,7 @@ BENCHMARKS: dict[str, str] = {
     "calibration": "vtms_ecu.calibration.bench:run",
     "fleet": "vtms_ecu.fleet.bench:run",
     "install": "vtms_ecu.install_bench:run",
+    "plant": "vtms_ecu.sim.bench:run",
 }
 
 
