@@ -3,7 +3,7 @@
 - Wax thermostat: the pellet warms towards the outlet coolant through a flow-dependent film;
   its wax melts over a range (latent heat as an apparent capacity), the valve lift follows the
   melted fraction through a friction dead band (the hysteresis). Opening 88 degC, fully open
-  102 degC (a typical 88-89 degC diesel thermostat, 8-10 mm lift over ~14 K).
+  103 degC (a typical 88-89 degC diesel thermostat, 8-10 mm lift over ~15 K).
 - Coolant pump: centrifugal, head ~ n^2, against the engine's passages in series with the
   parallel branches; the thermostat's main valve opens the radiator branch while its bypass
   disc closes the bypass. 100 l/min at 3000 rpm with the thermostat open; with the pump
@@ -12,7 +12,7 @@
 - Radiator: four segments along the coolant path, each a cross-flow (both fluids unmixed)
   epsilon-NTU element on its share of the face; air-side UA ~ v^0.55 (louvred fins),
   coolant side ~ mdot^0.8 with a laminar floor.
-- Fan: switched by the engine controller on the outlet coolant (on 101 degC, off 96 degC).
+- Fan: switched by the engine controller on the outlet coolant (on 101 degC, off 95 degC).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ class PlantParams:
     """The tunable physics of the circuit; effects that change the plant's build replace these."""
 
     thermostat_start_K: float = ZERO_DEGC_K + 88.0
-    thermostat_full_K: float = ZERO_DEGC_K + 102.0
+    thermostat_full_K: float = ZERO_DEGC_K + 103.0
     thermostat_dead_band: float = 0.12  # of full lift: ~1.7 K of hysteresis
     pellet_capacity_J_per_K: float = 8.0
     wax_latent_J: float = 1000.0  # 5 g of wax at ~200 kJ/kg
@@ -41,7 +41,7 @@ class PlantParams:
     ram_factor: float = 0.22  # face velocity / vehicle speed
     fan_face_speed_m_s: float = 3.2
     fan_on_K: float = ZERO_DEGC_K + 101.0
-    fan_off_K: float = ZERO_DEGC_K + 96.0
+    fan_off_K: float = ZERO_DEGC_K + 95.0
     outer_forced_coeff: float = 3.0  # W/(m2 K) per (m/s)^0.8 of under-hood air
     underhood_air_factor: float = 0.12  # under-hood air speed / vehicle speed
     pump_flow_per_rad_m3: float = 6.7e-6

@@ -12,8 +12,8 @@ degas tank. Oil: sump, the cooler's oil side, main gallery and the head's galler
 gearbox cell (oil and case) for the transmission-oil warmer.
 
 Sizes: a 2.0 l four-cylinder diesel with an aluminium head (AlSi7Mg, 2680 kg/m3, 910 J/(kg K),
-150 W/(m K)) and a grey-iron block (7200 kg/m3, 500 J/(kg K), 50 W/(m K)); 8.3 l of coolant,
-5 l of oil (typical of the class; the head's masses follow the bridge and deck dimensions).
+150 W/(m K)) and a grey-iron block (7200 kg/m3, 520 J/(kg K) at 120 degC, 50 W/(m K)); 8.3 l of
+coolant, 5 l of oil (typical of the class; the head's masses follow the bridge and deck sizes).
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from .properties import (
 )
 
 ALU = (2680.0, 910.0, 150.0)  # density, cp, conductivity
-IRON = (7200.0, 500.0, 50.0)
+IRON = (7200.0, 520.0, 50.0)  # grey iron at ~120 degC
 STEEL_CP = 480.0
 
 HOSE_IN_CELLS, RADIATOR_SEGMENTS, HOSE_OUT_CELLS = 4, 4, 3
