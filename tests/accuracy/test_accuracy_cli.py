@@ -40,7 +40,7 @@ def tables(tmp_path_factory):
 def report(tables, tmp_path_factory):
     out = tmp_path_factory.mktemp("acc")
     faulted, lagged = tables
-    argv = ["accuracy", str(faulted), str(lagged), "--out", str(out),
+    argv = ["accuracy", str(faulted), str(lagged), "--out", str(out), "--by-phase",
             "--channel-map", "coolant_engine_out_degC=CoolantTempEngineOutModel"]  # fmt: skip
     assert main(argv) == 0
     return json.loads((out / "accuracy.json").read_text()), out

@@ -73,6 +73,29 @@ def table_lines(results: list[RouteResult]) -> list[str]:
     return lines
 
 
+def phase_lines(results: list[RouteResult]) -> list[str]:
+    """RMSE / max |error| [K] per operating phase (qualifiers 0-2), one row per score."""
+    phases = ("warm_up", "hot", "engine_off")
+    head = f"{'route':24s} {'output':15s} {'vs':5s} " + " ".join(f"{p:>17s}" for p in phases)
+    lines = [head, "-" * len(head)]
+    for r in results:
+        for s in r.summary["scores"]:  # type: ignore[attr-defined]
+            cells = []
+            for phase in phases:
+                m = s["phases"][phase]["all"]
+                cells.append(
+                    f"{_fmt(m['rmse_K'], '.2f')} / {_fmt(m['max_abs_K'], '.1f')} ({m['n']})"
+                    if m["n"]
+                    else "-"
+                )
+            lines.append(
+                f"{r.name[:24]:24s} {_SHORT[s['output']]:15s} "
+                f"{'ref' if s['against'] == 'reference' else 'truth':5s} "
+                + " ".join(f"{c:>17s}" for c in cells)
+            )
+    return lines
+
+
 def plot_route(result: RouteResult, path: Path) -> None:
     import matplotlib
 

@@ -29,6 +29,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         metavar="COLUMN=OUTPUT",
         help="score table COLUMN against published OUTPUT (repeatable)",
     )
+    p.add_argument(
+        "--by-phase",
+        action="store_true",
+        help="also print RMSE / max per phase (warm-up, hot, engine off)",
+    )
     p.set_defaults(run=run)
 
 
@@ -52,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
 
     from vtms_ecu.accuracy import evaluate_table
     from vtms_ecu.accuracy.evaluate import TRUTH_SUFFIX
-    from vtms_ecu.accuracy.report import plot_route, table_lines, write_json
+    from vtms_ecu.accuracy.report import phase_lines, plot_route, table_lines, write_json
     from vtms_ecu.config import load_config
     from vtms_ecu.service.core import ServiceCore
 
@@ -76,6 +81,11 @@ def run(args: argparse.Namespace) -> int:
         return 2
     for line in table_lines(results):
         print(line)
+    if args.by_phase:
+        print()
+        print("RMSE / max |error| [K] (ticks) per phase, qualifiers 0-2:")
+        for line in phase_lines(results):
+            print(line)
     sigma = any(any(r.summary["sigma_available"].values()) for r in results)  # type: ignore[attr-defined]
     print(
         "vs ref: against the table's reference channels (what a bench measures); vs truth: "
