@@ -47,7 +47,7 @@ def _fmt(x: object, spec: str, pct: bool = False) -> str:
 def table_lines(results: list[RouteResult]) -> list[str]:
     """One row per route, output and what it is scored against (qualifiers 0-2, all phases)."""
     head = (
-        f"{'route':24s} {'output':15s} {'vs':5s} {'ticks':>6s} {'RMSE':>6s} {'max':>6s} "
+        f"{'route':30s} {'output':15s} {'vs':5s} {'ticks':>6s} {'RMSE':>6s} {'max':>6s} "
         f"{'bias':>6s} {'in2s':>5s} {'Valid':>5s} {'V>3s':>5s}"
     )
     lines = [head, "-" * len(head)]
@@ -57,7 +57,7 @@ def table_lines(results: list[RouteResult]) -> list[str]:
             m = s["phases"]["all"]["all"]
             share = shares.get(s["output"])  # type: ignore[union-attr]
             lines.append(
-                f"{r.name[:24]:24s} {_SHORT[s['output']]:15s} "
+                f"{r.name[:30]:30s} {_SHORT[s['output']]:15s} "
                 f"{'ref' if s['against'] == 'reference' else 'truth':5s} {m['n']:6d} "
                 f"{_fmt(m['rmse_K'], '6.2f'):>6s} {_fmt(m['max_abs_K'], '6.1f'):>6s} "
                 f"{_fmt(m['bias_K'], '+6.2f'):>6s} {_fmt(m['within_2sigma'], '', True):>5s} "
@@ -76,7 +76,7 @@ def table_lines(results: list[RouteResult]) -> list[str]:
 def phase_lines(results: list[RouteResult]) -> list[str]:
     """RMSE / max |error| [K] per operating phase (qualifiers 0-2), one row per score."""
     phases = ("warm_up", "hot", "engine_off")
-    head = f"{'route':24s} {'output':15s} {'vs':5s} " + " ".join(f"{p:>17s}" for p in phases)
+    head = f"{'route':30s} {'output':15s} {'vs':5s} " + " ".join(f"{p:>17s}" for p in phases)
     lines = [head, "-" * len(head)]
     for r in results:
         for s in r.summary["scores"]:  # type: ignore[attr-defined]
@@ -89,7 +89,7 @@ def phase_lines(results: list[RouteResult]) -> list[str]:
                     else "-"
                 )
             lines.append(
-                f"{r.name[:24]:24s} {_SHORT[s['output']]:15s} "
+                f"{r.name[:30]:30s} {_SHORT[s['output']]:15s} "
                 f"{'ref' if s['against'] == 'reference' else 'truth':5s} "
                 + " ".join(f"{c:>17s}" for c in cells)
             )
