@@ -156,3 +156,18 @@ def test_bench_map_holds_each_point_until_steady(vehicle):
         assert len(held) >= step.hold_s  # at least its minimum hold
         last = run.truth.loc[held.index[-60:]]
         assert np.ptp(last["valve_bridge_degC"]) < 0.3 + 0.05  # steady by the bench's rule
+
+
+def test_results_converge_as_dt_shrinks(vehicle):
+    """Implicit Euler is first order: the error against a fine step halves with dt."""
+    route = ROUTES["urban"](25.0)
+    route = dataclasses.replace(route, speed_kmh=route.speed_kmh[:600])
+    runs = {dt: run_route(vehicle, route, dt_s=dt).truth for dt in (0.1, 0.5, 1.0)}
+    for column in ("valve_bridge_degC", "head_jacket_coolant_degC", "coolant_engine_out_degC"):
+        fine = runs[0.1][column]
+        e05 = float(np.sqrt(np.mean((runs[0.5][column] - fine) ** 2)))
+        e10 = float(np.sqrt(np.mean((runs[1.0][column] - fine) ** 2)))
+        # first order: e(1.0) / e(0.5) ~ (1.0 - 0.1) / (0.5 - 0.1) = 2.25; 1.5 leaves room for
+        # the thermostat's and the refresh's discrete events
+        assert e10 > 1.5 * e05, column
+        assert e10 < 2.0, column  # at dt = 1 s still within 2 K RMS of dt = 0.1 s

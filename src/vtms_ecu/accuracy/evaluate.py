@@ -14,7 +14,7 @@ import pandas as pd
 
 from vtms_ecu.canio.faults import ServiceMode
 from vtms_ecu.errors import DataError
-from vtms_ecu.recordings import read_recording, table_frames
+from vtms_ecu.recordings import GENERIC_COLUMNS, read_recording, table_frames
 from vtms_ecu.replay import replay_frames
 from vtms_ecu.service.core import ServiceCore
 
@@ -69,8 +69,13 @@ def truth_path_for(table: Path) -> Path | None:
 
 def _time_offset(path: Path) -> float:
     """read_recording shifts time to start at its first complete row; the truth follows."""
-    raw = pd.read_csv(path, usecols=lambda c: str(c).strip().lower() == "time_s")
-    return float(pd.to_numeric(raw.iloc[:, 0], errors="coerce").dropna().iloc[0])
+    raw = pd.read_csv(path)
+    by_norm = {str(c).strip().lower(): c for c in raw.columns}
+    cols = [by_norm[c.lower()] for c in GENERIC_COLUMNS if c.lower() in by_norm]
+    numeric = raw[cols].apply(pd.to_numeric, errors="coerce")
+    complete = numeric.notna().all(axis=1)
+    times = numeric.loc[complete, by_norm["time_s"]] if "time_s" in by_norm else None
+    return float(times.min()) if times is not None and len(times) else 0.0
 
 
 def evaluate_table(

@@ -33,7 +33,8 @@ temperatures, ``energy_J`` heat through each boundary (+ in), ``stored_J`` sum C
 from __future__ import annotations
 
 from .effects import PLANT_EFFECTS, PlantEffect, make_effects
-from .plant import Plant, PlantInputs, PlantState, PlantTrace
+from .plant import Plant
+from .records import PlantInputs, PlantState, PlantTrace
 from .routes import ROUTES, BenchStep, Route, standard_routes
 from .run import CHANNELS, PlantRun, run_route
 from .sensors import (

@@ -24,8 +24,6 @@ import math
 from dataclasses import dataclass
 from typing import ClassVar, NamedTuple
 
-import numpy as np
-
 from .components import PlantParams, crossflow_effectiveness
 from .layout import IDX
 from .properties import AIR_CP_J_PER_KGK, COOLANT_CP_J_PER_KGK, GAS_CP_J_PER_KGK, FloatArray
@@ -188,6 +186,3 @@ def make_effects(names: list[str] | tuple[str, ...]) -> tuple[PlantEffect, ...]:
     if unknown:
         raise ValueError(f"unknown plant effect(s) {unknown}; choose from {sorted(PLANT_EFFECTS)}")
     return tuple(PLANT_EFFECTS[n]() for n in names)
-
-
-_ = np  # numpy is the array type of StepContext.temps_K

@@ -17,17 +17,15 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg.lapack import dgesv
 
-from vtms_ecu.model.driver import DriveTrace
 from vtms_ecu.vehicle import Vehicle
 
 from . import components as comp
 from .effects import PlantEffect, StepContext, Term
-from .engine import EngineGeometry, OperatingPoints, operating_points
+from .engine import EngineGeometry, operating_points
 from .layout import IDX, PATHS, RADIATOR_SEGMENTS, N, build_layout
 from .properties import (
     AIR_CP_J_PER_KGK,
@@ -44,6 +42,7 @@ from .properties import (
     oil_nu_scalar_m2_s,
     saturation_temperature_K,
 )
+from .records import PlantInputs, PlantState, PlantTrace
 
 AMBIENT_PRESSURE_PA = 101325.0
 _NU_OIL_REF = float(oil_kinematic_viscosity_m2_s(ZERO_DEGC_K + 90.0))
@@ -70,79 +69,6 @@ HYDRODYNAMIC, COLD_EXPONENT, COLD_CAP = 0.6, 0.35, 3.0
 #: gas side, thermostat and fan every step. The step stays implicit and its energy exact.
 REFRESH_S = 0.5
 ENGINE_COOLANT = ("block_jacket_1", "block_jacket_2", "head_main_1", "head_main_2", "outlet")
-
-
-@dataclass(frozen=True)
-class PlantInputs:
-    """Operating point on a uniform time grid (SI); the grid's step is the integration step."""
-
-    time_s: FloatArray
-    engine_speed_rad_s: FloatArray
-    bmep_Pa: FloatArray
-    engine_running: FloatArray
-    fuel_cut_off: FloatArray
-    vehicle_speed_m_s: FloatArray
-    ambient_K: FloatArray
-    wheel_power_W: FloatArray
-
-    @classmethod
-    def from_drive(cls, drive: DriveTrace, ambient_K: float, dt_s: float) -> PlantInputs:
-        """The driver model's trace resampled on a dt grid (speeds interpolated, flags held)."""
-        t = np.arange(drive.time_s[0], drive.time_s[-1] + 1e-9, dt_s)
-        held = np.clip(np.searchsorted(drive.time_s, t, side="right") - 1, 0, len(drive.time_s) - 1)
-
-        def lin(x: FloatArray) -> FloatArray:
-            return np.interp(t, drive.time_s, x)
-
-        running = drive.engine_running[held].astype(np.float64)
-        return cls(
-            time_s=t,
-            engine_speed_rad_s=lin(drive.engine_speed_rad_s) * running,
-            bmep_Pa=lin(drive.bmep_Pa) * running,
-            engine_running=running,
-            fuel_cut_off=drive.fuel_cut_off[held].astype(np.float64),
-            vehicle_speed_m_s=lin(drive.vehicle_speed_m_s),
-            ambient_K=np.full(len(t), float(ambient_K)),
-            wheel_power_W=lin(drive.wheel_power_W),
-        )
-
-
-@dataclass(frozen=True)
-class PlantState:
-    temps_K: FloatArray
-    pellet_K: float
-    lift: float
-    fan_on: bool = False
-
-    @classmethod
-    def soaked(cls, temp_K: float) -> PlantState:
-        """Every cell at one temperature (a soaked engine), thermostat closed."""
-        return cls(np.full(N, float(temp_K)), float(temp_K), 0.0, False)
-
-
-@dataclass(frozen=True)
-class PlantTrace:
-    """A run: cell temperatures at every grid time, circuit states, and the energy ledger."""
-
-    time_s: FloatArray
-    temps_K: FloatArray  # (steps + 1, cells)
-    lift: FloatArray
-    fan_on: FloatArray
-    mdot_coolant_kg_s: FloatArray
-    saturation_K: FloatArray
-    inputs: PlantInputs
-    op: OperatingPoints
-    energy_J: dict[str, float]  # heat in (> 0) or out (< 0) through each boundary, summed
-    stored_J: float  # sum C (T_end - T_start)
-    final: PlantState
-    capacity_J_per_K: FloatArray = field(repr=False)
-
-    def node(self, name: str) -> FloatArray:
-        return self.temps_K[:, IDX[name]]
-
-    @property
-    def energy_residual_J(self) -> float:
-        return self.stored_J - sum(self.energy_J.values())
 
 
 LEDGER = ("gas", "port", "friction", "radiator", "underhood")
@@ -441,7 +367,7 @@ class Plant:
         )
 
 
-def _apply(term, a_mat: FloatArray, rhs: FloatArray) -> None:  # type: ignore[no-untyped-def]
+def _apply(term: Term, a_mat: FloatArray, rhs: FloatArray) -> None:
     kind, node, other, g, temp = term.kind, term.node, term.other, term.g, term.temp_K
     if kind == "boundary":
         a_mat[node, node] += g
@@ -460,7 +386,7 @@ def _apply(term, a_mat: FloatArray, rhs: FloatArray) -> None:  # type: ignore[no
         raise ValueError(f"unknown term kind {kind!r}")
 
 
-def _book(term, T1: FloatArray, dt: float, ledger: dict[str, float]) -> None:  # type: ignore[no-untyped-def]
+def _book(term: Term, T1: FloatArray, dt: float, ledger: dict[str, float]) -> None:
     if term.kind == "boundary":
         q = term.g * (term.temp_K - T1[term.node])
     elif term.kind == "inlet":

@@ -21,8 +21,9 @@ from vtms_ecu.vehicle import Vehicle
 
 from .effects import make_effects
 from .layout import IDX
-from .plant import Plant, PlantInputs, PlantState, PlantTrace
+from .plant import Plant
 from .properties import ZERO_DEGC_K
+from .records import PlantInputs, PlantState, PlantTrace
 from .routes import BenchStep, Route
 from .sensors import OIL_SENDER, PRODUCTION_COOLANT, THERMOCOUPLE, SensorFault, SensorModel
 
