@@ -53,6 +53,7 @@ def _score(route, output, against):
 
 def test_broken_thermocouple_segments_are_excluded_and_reported(report):
     doc, out = report
+    assert doc["command"].startswith("vtms-ecu accuracy ") and "--channel-map" in doc["command"]
     route = doc["routes"][0]
     flags = {(f["column"], f["reason"]): f for f in route["flags"]}
     assert flags[("valve_bridge_degC", "out_of_range")]["samples"] == 40

@@ -98,7 +98,13 @@ def run(args: argparse.Namespace) -> int:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         header = {
-            "command": "vtms-ecu accuracy " + " ".join(sys.argv[2:] if len(sys.argv) > 2 else []),
+            "command": " ".join(
+                ["vtms-ecu accuracy", *args.tables]
+                + [f"--vehicle {args.vehicle}"] * bool(args.vehicle)
+                + [f"--config {args.config}"] * bool(args.config)
+                + [f"--channel-map {m}" for m in args.channel_map]
+                + [f"--out {args.out}"]
+            ),
             "vehicle": str(config.vehicle) if config.vehicle else "packaged reference vehicle",
             "scored_against": {
                 "reference": "the table's measured reference channels",
