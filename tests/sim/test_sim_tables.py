@@ -51,3 +51,10 @@ def test_unknown_columns_pass_or_are_ignored(tmp_path):
     got = read_recording(tmp_path / "x.csv", "generic")
     assert "operator_note" not in got.columns  # text: dropped without error
     assert np.isnan(got["liner_tc_degC"][4]) and got["liner_tc_degC"][5] == 105  # as read
+
+
+def test_the_cli_lists_every_route_and_effect_of_the_registries():
+    from vtms_ecu.cli.sim import EFFECT_NAMES, ROUTE_NAMES
+    from vtms_ecu.sim import PLANT_EFFECTS, ROUTES
+
+    assert set(ROUTE_NAMES) == set(ROUTES) and set(EFFECT_NAMES) == set(PLANT_EFFECTS)

@@ -34,7 +34,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         action="store_true",
         help="also print RMSE / max per phase (warm-up, hot, engine off)",
     )
-    p.set_defaults(run=run)
+    p.set_defaults(run=run, requires=("offline",))
 
 
 def _channel_map(specs: list[str]) -> dict[str, str]:

@@ -4,10 +4,20 @@ from __future__ import annotations
 
 import argparse
 
+# The registries' names (vtms_ecu.sim.ROUTES, PLANT_EFFECTS), spelt out so that building the
+# parser imports no offline library; a test keeps them equal.
+ROUTE_NAMES = ("bench_map", "bench_transient", "nedc", "urban", "wltc")
+EFFECT_NAMES = (
+    "cabin_heater",
+    "early_thermostat",
+    "egr_cooler",
+    "radiator_fouling",
+    "transmission_oil_warmer",
+    "underhood_convection",
+)
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    from vtms_ecu.sim import PLANT_EFFECTS, ROUTES
-
     p = sub.add_parser(
         "sim",
         help="the independent test plant: measured tables with reference channels and truth",
@@ -23,7 +33,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "oil_temp_degC) and its truth (the true temperatures, no lag or noise).",
     )
     which = plant.add_mutually_exclusive_group(required=True)
-    which.add_argument("--route", choices=sorted(ROUTES))
+    which.add_argument("--route", choices=ROUTE_NAMES)
     which.add_argument(
         "--standard",
         action="store_true",
@@ -32,7 +42,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     )
     plant.add_argument("--ambient", type=float, help="ambient [degC] (default: the route's)")
     plant.add_argument(
-        "--effect", action="append", default=[], choices=sorted(PLANT_EFFECTS), help="repeatable"
+        "--effect", action="append", default=[], choices=EFFECT_NAMES, help="repeatable"
     )
     plant.add_argument("--vehicle", help="vehicle file for engine data and driver (default: ref.)")
     plant.add_argument("--out", required=True, help="output folder")
@@ -47,7 +57,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         metavar="CHANNEL:KIND:START:END[:VALUE]",
         help="a sensor fault (kind gap, stuck, open_circuit, jump; times in s); repeatable",
     )
-    plant.set_defaults(run=run)
+    plant.set_defaults(run=run, requires=("offline",))
 
 
 def _faults(specs: list[str]) -> dict[str, tuple[object, ...]]:
