@@ -44,6 +44,7 @@ nav:
       - Import and replay: replay.md
       - Replay results: replay-output.md
       - Calibration: calibration.md
+      - Accuracy of the outputs: accuracy.md
       - Fleet scale: fleet.md
   - Reference:
       - Python API: api.md

@@ -150,9 +150,10 @@ def subparser(parser: argparse.ArgumentParser, path: list[str]) -> argparse.Argu
     """The parser of the subcommand path (`fleet replay`), following the words that name one."""
     for word in path:
         actions = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
-        if not actions or word not in actions[0].choices:
+        if not actions:
             break
-        parser = actions[0].choices[word]
+        if word in actions[0].choices:  # other words are option values (`--log-level warning`)
+            parser = actions[0].choices[word]
     return parser
 
 
