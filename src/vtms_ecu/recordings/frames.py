@@ -28,13 +28,15 @@ NS_PER_S = 1_000_000_000
 
 
 class Frame(NamedTuple):
-    """One CAN frame of a log: time in integer nanoseconds, classic or extended ID."""
+    """One CAN frame of a log: time in integer nanoseconds, classic or extended ID, classic
+    CAN or CAN FD (``is_fd``: an FD frame even when its payload has 8 bytes or fewer)."""
 
     t_ns: int
     arbitration_id: int
     data: bytes
     is_extended: bool = False
     channel: int | str | None = None
+    is_fd: bool = False
 
 
 # DBC signal -> (generic column, how to fill it when the column is absent)
