@@ -30,6 +30,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="tick grid: 'auto' = the service's own first output frame in the log if any "
         "(reproduces a recorded live run), else the first input frame",
     )
+    p.add_argument(
+        "--max-gap",
+        type=float,
+        default=None,
+        metavar="S",
+        help="a pause of the inputs longer than this is a discontinuity: not ticked through, "
+        "the model cooled down over it (engine off before it) or restarted (default 10 s)",
+    )
     p.add_argument("--to-bus", action="store_true", help="send the frames onto a bus instead")
     p.add_argument("--interface", default="socketcan", help="python-can interface (--to-bus)")
     p.add_argument("--channel", default="vcan0", help="bus channel (--to-bus)")
@@ -50,6 +58,11 @@ def run(args: argparse.Namespace) -> int:
     from vtms_ecu.replay.report import plot_result, summary_lines, write_table
     from vtms_ecu.service.core import ServiceCore
 
+    if args.max_gap is not None and not args.max_gap > 0:  # NaN too
+        print(
+            f"error: --max-gap {args.max_gap} is not a positive number of seconds", file=sys.stderr
+        )
+        return 2
     cli = {"vehicle": args.vehicle, "dbc": args.dbc, "state_file": args.state_file}
     config = load_config(args.config, cli=cli)
     core = ServiceCore.from_config(config)
@@ -60,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
         def progress(done_s: float) -> None:
             bar.update(done_s - bar.n)
 
-        result = replay(args.logs, core, origin=args.tick_origin, progress=progress)
+        gap = {} if args.max_gap is None else {"max_gap_s": args.max_gap}
+        result = replay(args.logs, core, origin=args.tick_origin, progress=progress, **gap)
     if args.out:
         write_table(result, args.out)
     if args.plot:

@@ -10,6 +10,15 @@ then replays on the live run's own tick times, so the outputs are identical), el
 input frame. Input frames
 before the origin were sent before the service ran: they are not fed (counted).
 
+A pause of the input frames longer than ``max_gap_s`` (default
+:data:`~vtms_ecu.service.core.GAP_LIMIT_S`) is a discontinuity: no ticks run across it; the
+core continues as a service started again after it (:meth:`ServiceCore.bridge_gap`: the exact
+engine-off cool-down when the engine was reported off before it, else a restart from the
+sensor) and the tick grid restarts at the first frame after it. So the ticks, the memory and
+the time of a replay are bounded by the frames in the logs (at most ``max_gap_s / dt_s`` ticks
+per frame), never by the span of their times. Each one is listed in
+``ReplayResult.discontinuities`` with its position.
+
 Result columns: ``time_s`` (from the first tick), every signal of VirtualTemps and
 VirtualTempStatus by DBC name as published (decoded from the output frames), then the latest
 used value of each input signal by DBC name (NaN before the first), in DBC units.
@@ -17,6 +26,7 @@ used value of each input signal by DBC name (NaN before the first), in DBC units
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -30,11 +40,12 @@ from vtms_ecu.canio.faults import FaultFlag
 from vtms_ecu.errors import DataError
 from vtms_ecu.recordings.frames import Frame
 from vtms_ecu.recordings.logformats import ReadStats, read_frames
-from vtms_ecu.service.core import ServiceCore
+from vtms_ecu.service.core import GAP_LIMIT_S, ServiceCore
 
 __all__ = [
     "RESULT_INPUTS",
     "RESULT_OUTPUTS",
+    "Bridged",
     "ReplayResult",
     "replay",
     "replay_frames",
@@ -46,6 +57,23 @@ RESULT_INPUTS: tuple[str, ...] = tuple(s for m in INPUT_MESSAGES for s in CONTRA
 _NS = 1_000_000_000
 
 
+@dataclass(frozen=True)
+class Bridged:
+    """One discontinuity of a replay: where, how long, what the core did (``bridge_gap``)."""
+
+    frame_index: int  # input frames fed before it
+    at_s: float  # time of the last tick before it, from the first tick [s]
+    gap_s: float | None  # the pause of the inputs; None: unknown (the log's clock was reset)
+    action: str  # "cool-down" or "restart"
+
+    def describe(self) -> str:
+        pause = "a clock reset" if self.gap_s is None else f"a pause of {self.gap_s:.6g} s"
+        return (
+            f"discontinuity at {self.at_s:.3f} s (after input frame {self.frame_index}): "
+            f"{pause}, {self.action}"
+        )
+
+
 @dataclass
 class ReplayResult:
     table: pd.DataFrame
@@ -55,6 +83,7 @@ class ReplayResult:
     ticks: int
     before_origin: int  # input frames older than the first tick, not fed
     timing_s: dict[str, float] = field(default_factory=dict)  # wall time by stage
+    discontinuities: list[Bridged] = field(default_factory=list)
 
     @property
     def faults_seen(self) -> FaultFlag:
@@ -77,8 +106,12 @@ def replay(
     origin: int | str = "auto",
     progress: Callable[[float], None] | None = None,
     stats: ReadStats | None = None,
+    max_gap_s: float = GAP_LIMIT_S,
 ) -> ReplayResult:
     """Run the logs through ``core``, ticks from ``origin`` (ns, ``"auto"`` or ``"first-frame"``).
+
+    ``max_gap_s``: the longest pause of the inputs ticked through (see the module docstring);
+    the log readers judge leaping timestamps by it too.
 
     ``"auto"``: :func:`tick_origin` if the service's output frames are in the logs, else the
     first input frame (``"first-frame"``).
@@ -94,8 +127,10 @@ def replay(
         origin_ns = origin
     else:
         raise ValueError(f"origin: {origin!r} is not 'auto', 'first-frame' or ns")
-    frames = read_frames(paths, frozenset(core.receive_ids), stats)
-    return replay_frames(frames, core, origin_ns=origin_ns, progress=progress, stats=stats)
+    frames = read_frames(paths, frozenset(core.receive_ids), stats, max_gap_s)
+    return replay_frames(
+        frames, core, origin_ns=origin_ns, progress=progress, stats=stats, max_gap_s=max_gap_s
+    )
 
 
 def replay_frames(
@@ -105,6 +140,7 @@ def replay_frames(
     origin_ns: int | None = None,
     progress: Callable[[float], None] | None = None,
     stats: ReadStats | None = None,
+    max_gap_s: float = GAP_LIMIT_S,
 ) -> ReplayResult:
     """:func:`replay` for frames in time order (e.g. :func:`~vtms_ecu.recordings.table_frames`
     without a file); ``origin_ns`` None: the first frame. Frames of other IDs are ignored."""
@@ -129,6 +165,13 @@ def replay_frames(
     next_ns = origin_ns
     before_origin = 0
     ticks = 0
+    if not (math.isfinite(max_gap_s) and max_gap_s > 0):
+        raise ValueError(f"max_gap_s must be a positive number of seconds, got {max_gap_s!r}")
+    limit_ns = round(max_gap_s * _NS)
+    last_ns = origin_ns  # the latest frame fed (the origin before the first)
+    fed = 0
+    bridged: list[Bridged] = []
+    skipped_ns = 0  # log time across discontinuities, not ticked
 
     cache: dict[tuple[int, bytes], dict[str, float]] = {}
 
@@ -173,10 +216,17 @@ def replay_frames(
             continue  # the daemon's receive filter
         t_ns = frame.t_ns
         if next_ns is None:
-            next_ns = origin_ns = t_ns
+            next_ns = origin_ns = last_ns = t_ns
         elif t_ns < origin_ns:  # type: ignore[operator]
             before_origin += 1
             continue
+        if t_ns - last_ns > limit_ns:  # type: ignore[operator]
+            reset = any(d.gap_s is None and d.at_ns == last_ns for d in stats.discontinuities)
+            gap_s = None if reset else (t_ns - last_ns) / _NS  # type: ignore[operator]
+            at_s = ((rows_t[-1] if rows_t else origin_ns) - origin_ns) / _NS  # type: ignore[operator]
+            bridged.append(Bridged(fed, at_s, gap_s, core.bridge_gap(gap_s)))
+            skipped_ns += t_ns - next_ns
+            next_ns = t_ns
         while next_ns <= t_ns:  # a tick due at the frame's time runs first, as in the daemon
             t0 = perf()
             out = tick(next_ns)
@@ -192,6 +242,8 @@ def replay_frames(
         if on_data(frame.arbitration_id, frame.data, t_ns, frame.is_extended):
             latest_used[frame.arbitration_id] = frame.data
         t_rx += perf() - t0
+        last_ns = t_ns
+        fed += 1
     if next_ns is None:
         raise DataError(f"no input frames ({', '.join(INPUT_MESSAGES)}) to replay")
     out = tick(next_ns)
@@ -219,9 +271,10 @@ def replay_frames(
         table=table,
         counters=core.counters(),
         read=stats,
-        duration_s=(next_ns - origin_ns) / _NS,  # type: ignore[operator]
+        duration_s=(next_ns - origin_ns - skipped_ns) / _NS,  # type: ignore[operator]
         ticks=ticks,
         before_origin=before_origin,
+        discontinuities=bridged,
         timing_s={
             "read_s": cpu_total - t_rx - t_tick - t_pub,  # log reading and ID filtering
             "decode_s": t_rx,  # core.on_data: E2E, cantools decoding, SI, supervision

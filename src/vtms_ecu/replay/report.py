@@ -56,6 +56,10 @@ def summary_lines(result: ReplayResult) -> list[str]:
         longest = max(result.read.gaps, key=lambda g: g[1])
         n_gaps = len(result.read.gaps)
         lines.append(f"gaps > 1 s: {n_gaps} (longest {longest[1]:.1f} s at {longest[0]:.1f} s)")
+    shown = result.discontinuities[:10]
+    lines.extend(d.describe() for d in shown)
+    if len(result.discontinuities) > len(shown):
+        lines.append(f"... {len(result.discontinuities) - len(shown)} more discontinuities")
     faults = result.faults_seen
     names = [f.name for f in FaultFlag if f & faults and f.name]
     lines.append(f"faults seen: {', '.join(names) if names else 'none'}")

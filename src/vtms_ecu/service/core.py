@@ -32,6 +32,7 @@ from vtms_ecu.canio.faults import FaultFlag, Qualifier, ServiceMode
 from vtms_ecu.canio.units import K_to_degc
 from vtms_ecu.config import ServiceConfig
 from vtms_ecu.errors import ConfigError
+from vtms_ecu.model.cooldown import CoolDown
 from vtms_ecu.model.network import Inputs, Model, State
 from vtms_ecu.model.observer import Observer, hot_state, reinitialise
 from vtms_ecu.model.params import ENGINE_OUTLET, N_NODES
@@ -60,6 +61,9 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 _NS = 1_000_000_000
+#: A pause of the inputs longer than this is a discontinuity when driving the core from
+#: recorded frames (the same default as the log readers' limit).
+GAP_LIMIT_S = 10.0
 
 #: Bounds of every node of a sane model state [K]: far beyond any engine, short of nonsense.
 STATE_BOUNDS_K = (150.0, 2000.0)
@@ -99,13 +103,10 @@ class ServiceCore:
         self.dt_s = self.period_ns / _NS
         self._model = Model(vehicle.thermal)
         self._observer = Observer(self._model)  # state correction from the coolant sensor
-        cycle_ns = {name: cycle_time_ns(db, name) for name in INPUT_MESSAGES}
+        self._cycle_ns = {name: cycle_time_ns(db, name) for name in INPUT_MESSAGES}
         self._supervision_params = supervision or supervision_params_for(vehicle)
-        self._supervisor = Supervisor(
-            cycle_times_ns=cycle_ns,
-            limits=si_limits(db),
-            params=self._supervision_params,
-        )
+        self._supervisor = self._new_supervisor()
+        self._cooldown: CoolDown | None = None
         self._outputs = OutputFrames(db, self.period_ns)
         self._count: dict[str, int] = {
             key: 0
@@ -116,6 +117,8 @@ class ServiceCore:
                 "model.steps",
                 "model.start",
                 "model.reinit",
+                "gap.cool_down",
+                "gap.restart",
                 "tx.encode_error",
                 *self._outputs.counter_keys,
             )
@@ -264,6 +267,58 @@ class ServiceCore:
         self._observer.reset()
         self._limiter.log(logging.ERROR, "model_reinit", t_ns, "model_reinit", reason=reason)
 
+    # ------------------------------------------------------------------ discontinuities
+    def bridge_gap(self, gap_s: float | None) -> str:
+        """Continue after the inputs stopped for ``gap_s`` (None: unknown, a clock reset),
+        longer than a replay's limit, as a service started again after that pause.
+
+        With the model running and the engine reported off at the last tick, the pause is
+        a key-off: the state is propagated over it with the exact cool-down
+        (:class:`~vtms_ecu.model.cooldown.CoolDown`) toward the last ambient and the model
+        continues from there (``"cool-down"``). Otherwise nothing is known of the pause and
+        the model starts afresh from the sensor when INIT ends (``"restart"``). Either way
+        supervision and E2E start again and the next tick may be at any later time;
+        counters carry on, the fault statistics do not count the pause.
+        """
+        state, verdict = self._state, self._verdict
+        ambient = verdict.inputs.get("temp_ambient_K") if verdict is not None else None
+        engine_off = verdict is not None and verdict.inputs.get("engine_running") is False
+        resumed: State | None = None
+        if (
+            state is not None
+            and gap_s is not None
+            and engine_off
+            and isinstance(ambient, float)
+            and math.isfinite(ambient)
+        ):
+            if self._cooldown is None:
+                self._cooldown = CoolDown(self._model)
+            resumed = self._cooldown.propagate(state, gap_s, ambient)
+        kind = "cool-down" if resumed is not None else "restart"
+        self._count["gap.cool_down" if resumed is not None else "gap.restart"] += 1
+        statistics = self._supervisor.statistics
+        if self._last_tick_ns is not None:
+            self._supervisor.summary(self._last_tick_ns)  # the last sample, recorded
+            statistics.pause(self._last_tick_ns + self.period_ns)
+        self._supervisor = self._new_supervisor()
+        self._supervisor.statistics = statistics
+        self._receiver.restart(self._supervisor)
+        self._state, self._restored = None, resumed
+        self._last_tick_ns = None
+        self._verdict = None
+        self._observer.reset()
+        _log.info(
+            "discontinuity gap_s=%s action=%s", "unknown" if gap_s is None else f"{gap_s:g}", kind
+        )
+        return kind
+
+    def _new_supervisor(self) -> Supervisor:
+        return Supervisor(
+            cycle_times_ns=self._cycle_ns,
+            limits=si_limits(self.db),
+            params=self._supervision_params,
+        )
+
     def _hot_state(self, temp_K: float, inputs: Inputs) -> State:
         """A state from scratch that errs hot: the metal as hot above ``temp_K`` as at the
         fallback operating point (full load)."""
@@ -373,23 +428,35 @@ class ServiceCore:
 
 
 def drive_frames(
-    core: ServiceCore, frames: Iterable[tuple[can.Message, int]], start_ns: int | None = None
+    core: ServiceCore,
+    frames: Iterable[tuple[can.Message, int]],
+    start_ns: int | None = None,
+    max_gap_s: float = GAP_LIMIT_S,
 ) -> Iterator[tuple[int, list[can.Message]]]:
     """Feed time-ordered ``(frame, t_ns)`` to ``core`` with ticks on its period grid.
 
     Ticks fall at ``start_ns + k * period_ns`` (``start_ns`` defaults to the first frame's
     time); a frame at exactly a tick time is fed before that tick. Yields ``(tick_ns,
     output frames)`` for every tick up to the first grid time at or after the last frame.
-    This is how replay and tests drive the core with frame timestamps.
+    A frame more than ``max_gap_s`` after the previous one (or the start) is a discontinuity
+    (:meth:`ServiceCore.bridge_gap`): the grid restarts at it, so the ticks are bounded by
+    the frames, never by the span of their times. This is how tests drive the core with
+    frame timestamps.
     """
     period = core.period_ns
+    limit_ns = round(max_gap_s * _NS)
     next_ns = start_ns
+    last_ns = start_ns
     for msg, t_ns in frames:
         if next_ns is None:
+            next_ns = t_ns
+        elif last_ns is not None and t_ns - last_ns > limit_ns:
+            core.bridge_gap((t_ns - last_ns) / _NS)
             next_ns = t_ns
         while next_ns < t_ns:
             yield next_ns, core.tick(next_ns)
             next_ns += period
         core.on_frame(msg, t_ns)
+        last_ns = t_ns
     if next_ns is not None:
         yield next_ns, core.tick(next_ns)

@@ -51,6 +51,12 @@ class Receiver:
         #: Time of the last used frame of each input message [ns]; None: never.
         self.last_used_ns: dict[str, int | None] = dict.fromkeys(INPUT_MESSAGES)
 
+    def restart(self, supervisor: Supervisor) -> None:
+        """Start again with a new supervisor: E2E counters and last-used times forgotten."""
+        self._supervisor = supervisor
+        self.decoder.reset()
+        self.last_used_ns = dict.fromkeys(INPUT_MESSAGES)
+
     def on_frame(self, msg: can.Message, t_ns: int) -> bool:
         """Account for one received frame at ``t_ns``; True if its values were used."""
         if msg.is_error_frame:

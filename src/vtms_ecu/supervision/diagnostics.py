@@ -39,12 +39,17 @@ class FaultStatistics:
     )
     _prev: tuple[int, FaultFlag, ServiceMode] | None = field(init=False, default=None)
     _start_ns: int | None = field(init=False, default=None)
+    _paused_ns: int = field(init=False, default=0)
+    _paused_at: int | None = field(init=False, default=None)
     ticks: int = 0
 
     def record(self, t_ns: int, faults: FaultFlag, mode: ServiceMode) -> None:
         """The state at ``t_ns``; a second record at the same ``t_ns`` replaces the first."""
         if self._start_ns is None:
             self._start_ns = t_ns
+        if self._paused_at is not None:
+            self._paused_ns += max(t_ns - self._paused_at, 0)
+            self._paused_at = None
         prev = self._prev
         if prev is not None and prev[0] == t_ns:
             self._prev = (t_ns, faults, mode)
@@ -63,6 +68,13 @@ class FaultStatistics:
                             c.first_ns = t_ns
                     c.last_ns = t_ns
         self._prev = (t_ns, faults, mode)
+
+    def pause(self, t_ns: int) -> None:
+        """The latest sample ends at ``t_ns``; the time until the next sample is not counted
+        (a replay's discontinuity: the recording has nothing in it)."""
+        self._close(t_ns)
+        self._prev = None
+        self._paused_at = t_ns
 
     def _close(self, t_ns: int) -> None:
         """Credit the previous sample with the time until ``t_ns``."""
@@ -87,8 +99,9 @@ class FaultStatistics:
             for bit in _BITS:
                 if prev[1] & bit:
                     active[bit] += t_ns - prev[0]
-        end = t_ns if t_ns is not None else (prev[0] if prev is not None else None)
+        end = t_ns if t_ns is not None else (prev[0] if prev is not None else self._paused_at)
         duration_ns = end - self._start_ns if end is not None and self._start_ns is not None else 0
+        duration_ns -= self._paused_ns
         faults = {
             _name(bit): {
                 "occurrences": c.occurrences,
