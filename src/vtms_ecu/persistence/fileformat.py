@@ -22,7 +22,9 @@ across boots.
 
 `decode` checks, in this order: size, UTF-8 and JSON (truncated or corrupt), format, version,
 checksum, every field, vehicle identity, the saved time against now, the temperatures; the
-first failure is the verdict. It never raises for bad bytes.
+first failure is the verdict. It never raises for bad bytes: a number too large for a float
+(an integer of 400 digits) is implausible, and anything else the checks did not foresee is
+corrupt. The sequence wraps from 2**63 - 1 to 1 (`next_sequence`).
 """
 
 from __future__ import annotations
@@ -70,6 +72,7 @@ class LoadStatus(Enum):
     OTHER_VEHICLE = "other-vehicle"
     FUTURE_DATED = "future-dated"
     IMPLAUSIBLE = "implausible"
+    NOT_A_FILE = "not-a-file"  # a FIFO, a device (a symlink to /dev/zero), a socket
 
     @property
     def usable(self) -> bool:
@@ -108,6 +111,11 @@ class _RejectError(Exception):
         super().__init__(reason)
         self.status = status
         self.reason = reason
+
+
+def next_sequence(sequence: int) -> int:
+    """The sequence of the next save: +1, from 2**63 - 1 back to 1 (it fits int64)."""
+    return sequence + 1 if 0 <= sequence < _INT64_MAX else 1
 
 
 def utc_text(wall_time_ns: int) -> str:
@@ -172,6 +180,14 @@ def decode(
         _plausible(stored)
     except _RejectError as rej:
         return Decoded(rej.status, rej.reason, None, document, checksum_ok)
+    except Exception as exc:  # a check that did not foresee this content: never a traceback
+        return Decoded(
+            LoadStatus.CORRUPT,
+            f"cannot be decoded ({type(exc).__name__}: {str(exc)[:80]})",
+            None,
+            document,
+            checksum_ok,
+        )
     return Decoded(status, reason, stored, document, checksum_ok)
 
 
@@ -349,7 +365,12 @@ def _number(doc: Mapping[str, Any], key: str, where: str) -> float:
     value = doc.get(key)
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise _RejectError(LoadStatus.CORRUPT, f"{where}{key}: expected a number, got {value!r}")
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:  # an integer beyond any float, e.g. 10**400
+        raise _RejectError(
+            LoadStatus.IMPLAUSIBLE, f"{where}{key}: an integer of {len(str(value))} digits"
+        ) from None
     if not math.isfinite(x):
         raise _RejectError(LoadStatus.IMPLAUSIBLE, f"{where}{key}: {x!r} is not finite")
     return x
@@ -364,5 +385,6 @@ __all__ = [
     "StoredState",
     "decode",
     "encode",
+    "next_sequence",
     "utc_text",
 ]

@@ -27,7 +27,7 @@ from typing import Any
 from vtms_ecu.canio.faults import FaultFlag, Qualifier, ServiceMode
 from vtms_ecu.model.cooldown import CoolDown
 from vtms_ecu.model.network import Inputs, Model, State
-from vtms_ecu.persistence.fileformat import StoredState, encode
+from vtms_ecu.persistence.fileformat import StoredState, encode, next_sequence
 from vtms_ecu.persistence.store import LoadOutcome, load_for_start, write_atomic
 from vtms_ecu.persistence.warmstart import (
     Convergence,
@@ -134,7 +134,7 @@ class StatePersistence:
         now_wall_ns: int,
         supervision: Mapping[str, Any] | None = None,
     ) -> bytes:
-        self._sequence += 1
+        self._sequence = next_sequence(self._sequence)
         return encode(
             StoredState(
                 state,

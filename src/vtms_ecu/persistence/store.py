@@ -20,7 +20,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from vtms_ecu.errors import StateFileError
-from vtms_ecu.persistence.fileformat import Decoded, LoadStatus, decode, utc_text
+from vtms_ecu.persistence.fileformat import (
+    MAX_FILE_BYTES,
+    Decoded,
+    LoadStatus,
+    decode,
+    utc_text,
+)
+from vtms_ecu.safeio import FileTooLargeError, NotRegularFileError, read_regular
 
 __all__ = ["LoadOutcome", "read_state", "set_aside", "write_atomic"]
 
@@ -102,11 +109,20 @@ def read_state(
     vehicle_digest: str | None,
     now_wall_ns: int | None,
 ) -> Decoded:
-    """Read and judge the file; never raises for what is (or is not) at the path."""
+    """Read and judge the file; never raises for what is (or is not) at the path.
+
+    Only a regular file of at most MAX_FILE_BYTES is read (:func:`vtms_ecu.safeio.read_regular`:
+    no hang on a FIFO, no gigabytes from a symlink to /dev/zero): anything else is NOT_A_FILE
+    or CORRUPT, set aside at start-up like a corrupt file.
+    """
     try:
-        data = path.read_bytes()
+        data = read_regular(path, MAX_FILE_BYTES)
     except FileNotFoundError:
         return Decoded(LoadStatus.MISSING, "no file")
+    except NotRegularFileError as exc:
+        return Decoded(LoadStatus.NOT_A_FILE, str(exc.strerror))
+    except FileTooLargeError as exc:
+        return Decoded(LoadStatus.CORRUPT, f"{exc.strerror}: far too large for a state file")
     except OSError as exc:
         return Decoded(LoadStatus.UNREADABLE, f"cannot read ({exc.strerror or exc})")
     return decode(
@@ -119,7 +135,7 @@ def set_aside(path: Path, status: LoadStatus, now_wall_ns: int) -> Path | None:
     stamp = utc_text(now_wall_ns).replace(":", "").replace("-", "")[:15] + "Z"
     target = path.with_name(f"{path.name}.{status.value}-{stamp}")
     n = 1
-    while target.exists():
+    while os.path.lexists(target):
         n += 1
         target = path.with_name(f"{path.name}.{status.value}-{stamp}-{n}")
     try:
@@ -140,8 +156,8 @@ def load_for_start(
         path, vehicle_id=vehicle_id, vehicle_digest=vehicle_digest, now_wall_ns=now_wall_ns
     )
     aside = None
-    if not decoded.status.usable and path.is_file():
-        aside = set_aside(path, decoded.status, now_wall_ns)
+    if not decoded.status.usable and os.path.lexists(path) and not path.is_dir():
+        aside = set_aside(path, decoded.status, now_wall_ns)  # a FIFO or a symlink: the entry
     outcome = LoadOutcome(path, decoded, aside)
     if decoded.status in (LoadStatus.OK, LoadStatus.MISSING):  # a first start is no fault
         _log.info(outcome.log_line())
