@@ -366,7 +366,7 @@ def with_value(key: str, value: object) -> dict[str, Any]:
 @pytest.mark.parametrize(
     ("key", "value", "named", "message"),
     [
-        ("vehicle_mass_kg", 0.0, "vehicle_mass_kg", "outside (0"),
+        ("vehicle_mass_kg", 0.0, "vehicle_mass_kg", "outside [100"),
         ("vehicle_mass_kg", "1870", "vehicle_mass_kg", "expected a number"),
         ("vehicle_mass_kg", math.inf, "vehicle_mass_kg", "not finite"),
         ("vehicle_mass_kg", math.nan, "vehicle_mass_kg", "not finite"),

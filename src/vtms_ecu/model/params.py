@@ -177,6 +177,15 @@ def _vogel(oil: OilParams) -> tuple[float, float, float]:
     return b, a_log, c
 
 
+# Physical lower bounds of the vehicle file's positive quantities: below them a value is not
+# an engine's (a 1e-300 kg node made the network infinitely stiff and a replay never end).
+MIN_MASS_KG = 0.01  # a thermal node lighter than 10 g
+MIN_VOLUME_L = 0.01  # a coolant volume under 10 ml
+MIN_CONDUCTANCE_W_PER_K = 1e-3
+MIN_MDOT_KG_S = 1e-3  # a reference flow under 1 g/s
+MIN_FLOW_L_MIN = 0.1
+
+
 def _node(t: Table, key: str) -> int:
     name = t.string(key)
     if name not in NODE_INDEX:
@@ -216,14 +225,14 @@ def thermal_params_from_mapping(root: Table, displacement_m3: float) -> ThermalP
     solids = root.table("solids")
     for name in SOLIDS:
         s = solids.table(name)
-        capacity[NODE_INDEX[name]] = s.number("mass_kg", 0, 500, lo_open=True) * s.number(
+        capacity[NODE_INDEX[name]] = s.number("mass_kg", MIN_MASS_KG, 500) * s.number(
             "cp_J_per_kgK", 100, 2000
         )
         s.string("material")
         s.finish(ignore=("assumed", "note"))
     solids.finish()
     for name in COOLANT:
-        vol_m3 = volumes.number(name, 0.0, 50.0, lo_open=True, unit="l")
+        vol_m3 = volumes.number(name, MIN_VOLUME_L, 50.0, unit="l")
         capacity[NODE_INDEX[name]] = vol_m3 * coolant.density_kg_m3 * coolant.cp_J_per_kgK
     volumes.finish(ignore=("assumed", "note"))
     coolant_t.finish(ignore=("assumed", "note", "mixture"))
@@ -241,7 +250,7 @@ def thermal_params_from_mapping(root: Table, displacement_m3: float) -> ThermalP
         a, b = _node(c, "a"), _node(c, "b")
         if a == b:
             raise ConfigError(f"conduction[{i}]: a node cannot conduct to itself")
-        conduction.append((a, b, c.number("conductance_W_per_K", 0, 1e5, lo_open=True)))
+        conduction.append((a, b, c.number("conductance_W_per_K", MIN_CONDUCTANCE_W_PER_K, 1e5)))
         c.finish(ignore=("assumed", "note"))
 
     amb_t = root.table("ambient_losses_W_per_K")
@@ -262,7 +271,7 @@ def thermal_params_from_mapping(root: Table, displacement_m3: float) -> ThermalP
                 node_b=_node(c, "fluid"),
                 floor_W_per_K=c.number("floor_W_per_K", 0, 1e4),
                 ref_W_per_K=c.number("ref_W_per_K", 0, 1e5),
-                mdot_ref_kg_s=c.number("mdot_ref_kg_s", 0, 100, lo_open=True),
+                mdot_ref_kg_s=c.number("mdot_ref_kg_s", MIN_MDOT_KG_S, 100),
                 exponent=c.number("exponent", 0, 1.5, default=0.8),
                 flow=c.string("flow", FLOW_SOURCES),
             )
@@ -276,17 +285,17 @@ def thermal_params_from_mapping(root: Table, displacement_m3: float) -> ThermalP
         * 1e-3
         / 60
         / (1000 * 2 * math.pi / 60),
-        max_flow_m3_s=p.number("max_flow_l_min", 0, 1000, lo_open=True, unit="l_min"),
+        max_flow_m3_s=p.number("max_flow_l_min", MIN_FLOW_L_MIN, 1000, unit="l_min"),
         heater_share=p.number("heater_share", 0, 0.5),
     )
     p.finish(ignore=("assumed", "note"))
     op = root.table("oil_pump")
     oil_pump = OilPumpParams(
-        flow_per_speed_m3_per_rad=op.number("flow_at_1000rpm_l_min", 0, 200, lo_open=True)
+        flow_per_speed_m3_per_rad=op.number("flow_at_1000rpm_l_min", MIN_FLOW_L_MIN, 200)
         * 1e-3
         / 60
         / (1000 * 2 * math.pi / 60),
-        max_flow_m3_s=op.number("max_flow_l_min", 0, 500, lo_open=True, unit="l_min"),
+        max_flow_m3_s=op.number("max_flow_l_min", MIN_FLOW_L_MIN, 500, unit="l_min"),
     )
     op.finish(ignore=("assumed", "note"))
 
@@ -298,8 +307,8 @@ def thermal_params_from_mapping(root: Table, displacement_m3: float) -> ThermalP
         heating_opening=h_o,
         cooling_temps_K=c_t,
         cooling_opening=c_o,
-        time_constant_s=th.number("time_constant_s", 0, 600, lo_open=True),
-        radiator_share_full_open=th.number("radiator_share_full_open", 0, 1, lo_open=True),
+        time_constant_s=th.number("time_constant_s", 0.1, 600),
+        radiator_share_full_open=th.number("radiator_share_full_open", 0.01, 1),
     )
     th.finish(ignore=("assumed", "note"))
     # Hysteresis: at any temperature the cooling curve is at least as open as the heating one.
@@ -311,13 +320,13 @@ def thermal_params_from_mapping(root: Table, displacement_m3: float) -> ThermalP
 
     r = root.table("radiator")
     radiator = RadiatorParams(
-        ua_air_ref_W_per_K=r.number("ua_air_ref_W_per_K", 0, 1e5, lo_open=True),
-        mdot_air_ref_kg_s=r.number("mdot_air_ref_kg_s", 0, 20, lo_open=True),
+        ua_air_ref_W_per_K=r.number("ua_air_ref_W_per_K", 1.0, 1e5),
+        mdot_air_ref_kg_s=r.number("mdot_air_ref_kg_s", MIN_MDOT_KG_S, 20),
         air_exponent=r.number("air_exponent", 0, 1.5),
-        ua_coolant_ref_W_per_K=r.number("ua_coolant_ref_W_per_K", 0, 1e5, lo_open=True),
-        mdot_coolant_ref_kg_s=r.number("mdot_coolant_ref_kg_s", 0, 20, lo_open=True),
+        ua_coolant_ref_W_per_K=r.number("ua_coolant_ref_W_per_K", 1.0, 1e5),
+        mdot_coolant_ref_kg_s=r.number("mdot_coolant_ref_kg_s", MIN_MDOT_KG_S, 20),
         coolant_exponent=r.number("coolant_exponent", 0, 1.5),
-        face_area_m2=r.number("face_area_m2", 0, 2, lo_open=True),
+        face_area_m2=r.number("face_area_m2", 0.01, 2),
         ram_coefficient=r.number("ram_coefficient", 0, 1),
         natural_air_speed_m_s=r.number("natural_air_speed_m_s", 0, 2),
     )
