@@ -39,6 +39,7 @@ from types import MappingProxyType
 from typing import Any
 
 from vtms_ecu.errors import ConfigError
+from vtms_ecu.safeio import MAX_CONFIG_BYTES, read_regular
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -228,7 +229,7 @@ def _parse(name: str, raw: object, where: str) -> object:
 
 def _read_toml(path: Path) -> dict[str, object]:
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_regular(path, MAX_CONFIG_BYTES).decode("utf-8")
     except OSError as exc:
         raise ConfigError(f"config file {path}: cannot read ({exc.strerror or exc})") from exc
     except UnicodeDecodeError as exc:

@@ -23,6 +23,7 @@ from typing import BinaryIO
 
 __all__ = [
     "INFLATE_FLOOR_BYTES",
+    "MAX_CONFIG_BYTES",
     "MAX_INFLATE_RATIO",
     "MAX_TEXT_LINE",
     "FileTooLargeError",
@@ -41,6 +42,8 @@ __all__ = [
 MAX_INFLATE_RATIO = 50
 #: ... or to this, whichever is larger (a small file of a very regular bus).
 INFLATE_FLOOR_BYTES = 64 << 20
+#: A configuration or vehicle file is a few kB: only a regular file up to this is read.
+MAX_CONFIG_BYTES = 1 << 20
 #: Text logs are read in lines of at most this many characters (the longest real line, a CAN
 #: FD frame in ASC, has about 250): a "line" of a gigabyte is read in pieces.
 MAX_TEXT_LINE = 1 << 16

@@ -18,6 +18,7 @@ from vtms_ecu.model.effects import parse_effects, with_effects
 from vtms_ecu.model.fields import Table
 from vtms_ecu.model.params import ThermalParams, thermal_params_from_mapping
 from vtms_ecu.model.uncertainty import Uncertainty, uncertainty_from_table
+from vtms_ecu.safeio import MAX_CONFIG_BYTES, read_regular
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -64,7 +65,7 @@ def load_vehicle(path: str | Path | None = None) -> Vehicle:
     """Read and validate a vehicle file; None means the packaged reference vehicle."""
     p = Path(path) if path is not None else reference_vehicle_path()
     try:
-        raw = p.read_bytes()
+        raw = read_regular(p, MAX_CONFIG_BYTES)  # no FIFO, no device, nothing huge
     except OSError as exc:
         raise ConfigError(f"vehicle file {p}: cannot read ({exc.strerror or exc})") from exc
     try:

@@ -67,3 +67,21 @@ def test_a_vanishing_quantity_is_an_error_naming_it(reference, dotted) -> None:
 
 def test_the_reference_and_packaged_vehicles_are_inside_the_ranges(reference) -> None:
     vehicle_from_mapping(copy.deepcopy(reference))  # no ConfigError
+
+
+@pytest.mark.parametrize("kind", ["fifo", "symlink to /dev/zero"])
+def test_vehicle_and_config_files_are_regular_files(tmp_path, kind) -> None:
+    import os
+
+    from vtms_ecu.config import load_config
+    from vtms_ecu.vehicle import load_vehicle
+
+    path = tmp_path / "x.toml"
+    if kind == "fifo":
+        os.mkfifo(path)  # would block for ever
+    else:
+        path.symlink_to("/dev/zero")  # would fill memory
+    with pytest.raises(ConfigError, match="not a regular file"):
+        load_vehicle(path)
+    with pytest.raises(ConfigError, match="not a regular file"):
+        load_config(path)
