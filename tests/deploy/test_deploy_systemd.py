@@ -104,10 +104,19 @@ def test_unit_is_a_watched_notify_service_with_a_state_directory() -> None:
     assert d["Service.Restart"] == ["on-failure"]
     assert d["Service.WatchdogSec"] == ["5s"]
     assert d["Service.StateDirectory"] == ["vtms-ecu"]
-    assert d["Unit.StartLimitIntervalSec"] == ["0"]  # never give up restarting
+    # A crash loop stops: 5 failed starts within 5 min (RestartSec=2s) leave the unit failed.
+    assert d["Unit.StartLimitIntervalSec"] == ["300"]
+    assert d["Unit.StartLimitBurst"] == ["5"]
     assert d["Service.User"] == ["vtms-ecu"]
     exec_start = d["Service.ExecStart"][0].split()
     assert exec_start[1:] == ["run", "--config", "/etc/vtms-ecu/vtms-ecu.toml"]
+
+
+def test_unit_bounds_memory_and_tasks() -> None:
+    d = directives(UNIT)
+    assert d["Service.MemoryMax"] == ["256M"]
+    assert d["Service.MemorySwapMax"] == ["0"]
+    assert d["Service.TasksMax"] == ["32"]
 
 
 def test_unit_hardening() -> None:
