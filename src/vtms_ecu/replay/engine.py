@@ -239,7 +239,7 @@ def replay_frames(
             if progress is not None and ticks % 1000 == 0:
                 progress((next_ns - origin_ns) / _NS)  # type: ignore[operator]
         t0 = perf()
-        if on_data(frame.arbitration_id, frame.data, t_ns, frame.is_extended):
+        if on_data(frame.arbitration_id, frame.data, t_ns, frame.is_extended, frame.is_fd):
             latest_used[frame.arbitration_id] = frame.data
         t_rx += perf() - t0
         last_ns = t_ns

@@ -155,10 +155,16 @@ class ServiceCore:
         return self._receiver.on_frame(msg, t_ns)
 
     def on_data(
-        self, arbitration_id: int, data: bytes | bytearray, t_ns: int, is_extended: bool = False
+        self,
+        arbitration_id: int,
+        data: bytes | bytearray,
+        t_ns: int,
+        is_extended: bool = False,
+        is_fd: bool = False,
     ) -> bool:
-        """:meth:`on_frame` for a bare (ID, payload); never raises on any payload."""
-        return self._receiver.on_data(arbitration_id, data, t_ns, is_extended)
+        """:meth:`on_frame` for a bare (ID, payload); never raises on any payload (a CAN FD
+        frame on an input ID is rejected, ``rx.fd_frame``)."""
+        return self._receiver.on_data(arbitration_id, data, t_ns, is_extended, is_fd)
 
     # ------------------------------------------------------------------ ticks
     def tick(self, t_ns: int, lag_ns: int = 0, deadline_missed: bool = False) -> list[can.Message]:

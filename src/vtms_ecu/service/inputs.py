@@ -29,6 +29,7 @@ RECEIVE_COUNTERS: tuple[str, ...] = (
     "rx.not_input",
     "rx.error_frame",
     "rx.remote_frame",
+    "rx.fd_frame",
     *(f"rx.{m}.implausible" for m in INPUT_MESSAGES),
 )
 
@@ -45,6 +46,7 @@ class Receiver:
         limiter: RateLimiter,
     ) -> None:
         self.decoder = InputDecoder(db)
+        self._input_ids = frozenset(self.decoder.receive_ids)
         self._supervisor = supervisor
         self._count = count
         self._limiter = limiter
@@ -65,14 +67,35 @@ class Receiver:
         if msg.is_remote_frame:
             self._count["rx.remote_frame"] += 1
             return False
-        return self.on_data(msg.arbitration_id, msg.data, t_ns, msg.is_extended_id)
+        return self.on_data(msg.arbitration_id, msg.data, t_ns, msg.is_extended_id, msg.is_fd)
 
     def on_data(
-        self, arbitration_id: int, data: bytes | bytearray, t_ns: int, is_extended: bool = False
+        self,
+        arbitration_id: int,
+        data: bytes | bytearray,
+        t_ns: int,
+        is_extended: bool = False,
+        is_fd: bool = False,
     ) -> bool:
-        """:meth:`on_frame` for a bare (ID, payload); never raises on any payload."""
+        """:meth:`on_frame` for a bare (ID, payload); never raises on any payload.
+
+        The input messages are classic CAN frames: a CAN FD frame on an input ID is counted
+        (``rx.fd_frame``) and rejected whatever its length, never decoded as a classic one.
+        """
         count = self._count
         count["rx.total"] += 1
+        if is_fd and not is_extended and arbitration_id in self._input_ids:
+            count["rx.fd_frame"] += 1
+            count["rx.rejected"] += 1
+            self._limiter.log(
+                logging.WARNING,
+                ("fd", arbitration_id),
+                t_ns,
+                "frame_rejected",
+                id=f"0x{arbitration_id:03X}",
+                status="can_fd_on_classic_id",
+            )
+            return False
         decoded = self.decoder.decode(arbitration_id, data, t_ns, is_extended)
         if decoded is None:
             count["rx.not_input"] += 1
