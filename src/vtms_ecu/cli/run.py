@@ -71,7 +71,14 @@ def run(args: argparse.Namespace) -> int:
     from vtms_ecu.config import load_config
     from vtms_ecu.service.clock import MonotonicClock
     from vtms_ecu.service.core import ServiceCore
-    from vtms_ecu.service.daemon import BusLink, BusSpec, Daemon, open_bus, set_realtime_priority
+    from vtms_ecu.service.daemon import (
+        BusLink,
+        BusSpec,
+        Daemon,
+        ReceiveTime,
+        open_bus,
+        set_realtime_priority,
+    )
     from vtms_ecu.service.logfmt import kv
     from vtms_ecu.service.notify import Notifier
 
@@ -99,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     if not 0 <= args.rt_priority <= 99:
         raise ConfigError(f"--rt-priority: {args.rt_priority} outside [0, 99]")
     set_realtime_priority(args.rt_priority)
-    daemon = Daemon(core, link, clock, notifier=Notifier())
+    daemon = Daemon(core, link, clock, notifier=Notifier(), receive_time=ReceiveTime())
     from vtms_ecu.service.persist import attach
 
     attach(daemon, config)  # warm start and periodic saves when state_file is configured

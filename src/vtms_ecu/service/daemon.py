@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -31,7 +32,14 @@ from .core import ServiceCore
 from .logfmt import RateLimiter, kv
 from .notify import Notifier
 
-__all__ = ["BusLink", "BusSpec", "Daemon", "open_bus", "set_realtime_priority"]
+__all__ = [
+    "BusLink",
+    "BusSpec",
+    "Daemon",
+    "ReceiveTime",
+    "open_bus",
+    "set_realtime_priority",
+]
 
 _log = logging.getLogger(__name__)
 _NS = 1_000_000_000
@@ -226,6 +234,46 @@ class BusLink:
         self._backoff_ns = min(self._backoff_ns * 2, self._backoff_max_ns)
 
 
+class ReceiveTime:
+    """A received frame's time on the daemon's monotonic clock, from its receive timestamp.
+
+    Under a receive backlog the loop reads frames long after they arrived; stamped when read,
+    old frames would count as fresh. python-can's ``Message.timestamp`` is wall-clock seconds
+    (SocketCAN: the kernel's receive time, SO_TIMESTAMP; the virtual bus: the send time), so
+    the frame's age is ``wall_now - timestamp`` and its time ``mono_now - age``. A timestamp
+    that is not finite, lies ahead of the wall clock by more than ``tolerance_s`` (a clock
+    step) or is more than ``max_age_s`` old (an interface with a clock of its own) is not
+    believed: the frame gets ``mono_now`` (counted as ``rx.timestamp_fallback``). The times
+    never go backwards (the kernel stamps in receive order; reading two clocks per frame
+    jitters by microseconds).
+    """
+
+    def __init__(
+        self,
+        wall_ns: Callable[[], int] = time.time_ns,
+        *,
+        max_age_s: float = 60.0,
+        tolerance_s: float = 0.01,
+    ) -> None:
+        self._wall_ns = wall_ns
+        self._max_age_s = max_age_s
+        self._tolerance_s = tolerance_s
+        self.fallbacks = 0
+        self._last_ns: int | None = None
+
+    def __call__(self, msg: can.Message, mono_now_ns: int) -> int:
+        age_s = self._wall_ns() / _NS - msg.timestamp
+        if not (-self._tolerance_s <= age_s <= self._max_age_s):  # NaN too
+            self.fallbacks += 1
+            t_ns = mono_now_ns
+        else:
+            t_ns = mono_now_ns - max(round(age_s * _NS), 0)
+        if self._last_ns is not None and t_ns < self._last_ns:
+            t_ns = min(self._last_ns, mono_now_ns)
+        self._last_ns = t_ns
+        return t_ns
+
+
 TickHook = Callable[[ServiceCore, int], None]
 
 
@@ -233,6 +281,8 @@ class Daemon:
     """The real-time loop: ``run(stop)`` until the stop event is set.
 
     ``on_tick(scheduled_ns, started_ns)`` (optional) sees every tick, for benchmarks.
+    ``receive_time`` (a :class:`ReceiveTime`) stamps each received frame with its receive
+    timestamp on the clock; None (fake clocks, tests): with the clock's time when it is read.
     Hooks added with :meth:`add_tick_hook` run after each tick with ``(core, t_ns)`` and with
     :meth:`add_stop_hook` once at the end with ``(core, t_ns)`` (persistence, metrics); an
     exception from a hook is logged and does not stop the loop.
@@ -246,8 +296,10 @@ class Daemon:
         *,
         notifier: Notifier | None = None,
         on_tick: Callable[[int, int], None] | None = None,
+        receive_time: ReceiveTime | None = None,
     ) -> None:
         self.core = core
+        self.receive_time = receive_time
         self.link = link
         self.clock = clock
         self.notifier = notifier or Notifier({})
@@ -261,6 +313,7 @@ class Daemon:
             "loop.skipped_ticks": 0,
             "loop.lag_max_ns": 0,
             "loop.hook_errors": 0,
+            "rx.timestamp_fallback": 0,
         }
 
     def add_tick_hook(self, hook: TickHook) -> None:
@@ -327,8 +380,11 @@ class Daemon:
             msg = link.recv(clock.recv_timeout_s(next_ns))
             if msg is None:
                 clock.idle_until(next_ns, stop)
-            else:
+            elif self.receive_time is None:
                 core.on_frame(msg, clock.now_ns())
+            else:
+                core.on_frame(msg, self.receive_time(msg, clock.now_ns()))
+                self.counters["rx.timestamp_fallback"] = self.receive_time.fallbacks
         notifier.stopping()
         notifier.close()
         self._stop(clock.now_ns())
