@@ -21,7 +21,7 @@ import numpy as np
 from vtms_ecu.errors import DataError
 from vtms_ecu.model.linalg import FloatArray
 from vtms_ecu.model.simulate import Trace
-from vtms_ecu.recordings.tables import MAX_GAP_S
+from vtms_ecu.recordings.tables import MAX_GAP_S, check_table
 
 ZERO_DEGC_K = 273.15
 RPM = 2.0 * np.pi / 60.0
@@ -125,7 +125,7 @@ def recording_from_frame(df: Any, name: str) -> Recording:
         raise DataError(f"{name}: missing column(s) {', '.join(missing)}")
     if not any(c in df.columns for c in CHANNELS):
         raise DataError(f"{name}: no measured channel (one of {', '.join(CHANNELS)})")
-    df = df.sort_values("time_s").drop_duplicates("time_s")
+    df = check_table(df, name)  # finite, physically possible, increasing; repairs reported
     cols: dict[str, FloatArray] = {}
     for c in df.columns:
         try:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from vtms_ecu.recordings import LOG_FORMATS, PRESETS
 
@@ -46,6 +47,8 @@ def run(args: argparse.Namespace) -> int:
     vehicle = load_vehicle(args.vehicle)
     db = load_database(args.dbc) if args.dbc else load_database()
     s = import_recording(args.table, args.preset, args.out, vehicle, db, **options)
+    for line in s.repairs:
+        print(f"warning: {line}", file=sys.stderr)
     print(
         f"{args.table} ({args.preset}): {s.rows} rows, {s.duration_s:.1f} s -> {s.frames} frames "
         f"({', '.join(s.messages)}) in {s.out}"

@@ -13,16 +13,25 @@ from pathlib import Path
 
 from .frames import Frame, table_frames
 from .logformats import LOG_FORMATS, ReadStats, log_format, read_frames, write_log
-from .tables import GENERIC_COLUMNS, OPTIONAL_COLUMNS, PRESETS, read_recording
+from .tables import (
+    GENERIC_COLUMNS,
+    OPTIONAL_COLUMNS,
+    PHYSICAL_RANGES,
+    PRESETS,
+    check_table,
+    read_recording,
+)
 
 __all__ = [
     "GENERIC_COLUMNS",
     "LOG_FORMATS",
     "OPTIONAL_COLUMNS",
+    "PHYSICAL_RANGES",
     "PRESETS",
     "Frame",
     "ImportSummary",
     "ReadStats",
+    "check_table",
     "import_recording",
     "log_format",
     "read_frames",
@@ -39,6 +48,7 @@ class ImportSummary:
     frames: int
     messages: tuple[str, ...]
     out: Path
+    repairs: tuple[str, ...] = ()  # what check_table repaired in the table, one line each
 
 
 def import_recording(
@@ -62,4 +72,7 @@ def import_recording(
     write_log(out_path, frames)
     ids = {f.arbitration_id for f in frames}
     names = tuple(m.name for m in database.messages if m.frame_id in ids)  # type: ignore[attr-defined]
-    return ImportSummary(len(df), float(df["time_s"].iloc[-1]), len(frames), names, out_path)
+    repairs = tuple(df.attrs.get("repairs", ()))
+    return ImportSummary(
+        len(df), float(df["time_s"].iloc[-1]), len(frames), names, out_path, repairs
+    )

@@ -1,11 +1,14 @@
 """A table in the generic column form -> the input frames of the DBC, at their cycle times.
 
 Each input message is sampled on its own grid (``GenMsgCycleTime``: EngineData 20 ms, VehicleData
-and CoolantData 100 ms) from the first to the last row of the table: continuous signals are
-interpolated linearly between rows, ``engine_running`` is held from the last row (derived from
-the engine speed when the table has none). Values are
-clipped to the DBC range, then encoded strictly by :class:`~vtms_ecu.canio.codec.FrameEncoder`,
-which sets the E2E counter and CRC. CoolantData is only sent when the table has a measured
+and CoolantData 100 ms) from the first to the last row of the table, except inside logging gaps
+(more than :data:`~vtms_ecu.recordings.tables.MAX_GAP_S` without a row: nothing is known there,
+so the log has a gap too, and the frames are bounded by the rows, never by the span of their
+times): continuous signals are interpolated linearly between rows, ``engine_running`` is held
+from the last row (derived from the engine speed when the table has none). A value outside the
+DBC range is a DataError naming the column (tables checked by ``check_table`` have none), then
+values are encoded strictly by :class:`~vtms_ecu.canio.codec.FrameEncoder`, which sets the E2E
+counter and CRC. CoolantData is only sent when the table has a measured
 coolant temperature (without it the service sees the sensor as missing, as on a car without it);
 a missing pump duty is sent as ``MechanicalPump``, a missing fan duty as 0 %.
 """
@@ -72,15 +75,30 @@ def table_frames(table: pd.DataFrame, db: Database, start_ns: int = 0) -> list[F
         from .tables import RUNNING_MIN_RPM
 
         table = table.assign(engine_running=(table["engine_speed_rpm"] >= RUNNING_MIN_RPM) * 1.0)
-    t_end_s = float(table["time_s"].iloc[-1])
+    from .tables import MAX_GAP_S
+
+    rows_s = table["time_s"].to_numpy(float)
+    if not (np.isfinite(rows_s).all() and (np.diff(rows_s) > 0).all() and rows_s[0] >= 0):
+        raise DataError("time_s must be finite, >= 0 and increasing (see check_table)")
+    cut = np.flatnonzero(np.diff(rows_s) > MAX_GAP_S)
+    spans = list(zip(rows_s[np.r_[0, cut + 1]], rows_s[np.r_[cut, len(rows_s) - 1]], strict=True))
     frames: list[Frame] = []
     for name in INPUT_MESSAGES:
         message = db.get_message_by_name(name)
         if name == "CoolantData" and "coolant_engine_out_degC" not in table.columns:
             continue
         period_ns = round(message.cycle_time * 1e6)
-        k = np.arange(int(t_end_s * NS_PER_S) // period_ns + 1, dtype=np.int64)
-        t_ns = k * period_ns
+        t_ns = np.concatenate(
+            [
+                np.arange(
+                    -(-round(a * NS_PER_S) // period_ns),
+                    int(b * NS_PER_S) // period_ns + 1,
+                    dtype=np.int64,
+                )
+                * period_ns
+                for a, b in spans
+            ]
+        )
         t_s = t_ns / NS_PER_S
         encoder = make_encoder(db, name)
         columns: dict[str, np.ndarray] = {}
@@ -89,7 +107,12 @@ def table_frames(table: pd.DataFrame, db: Database, start_ns: int = 0) -> list[F
             signal = message.get_signal_by_name(signal_name)
             if column in table.columns:
                 values = _sample(table, column, t_s, signal_name in _HELD)
-                values = np.clip(values, signal.minimum, signal.maximum)
+                outside = ~((values >= signal.minimum) & (values <= signal.maximum))
+                if outside.any():
+                    raise DataError(
+                        f"column {column}: {values[outside][0]:g} outside the DBC range "
+                        f"{signal.minimum:g}..{signal.maximum:g} of {name}.{signal_name}"
+                    )
             elif default is not None:
                 values = np.full(len(t_s), default)
             else:

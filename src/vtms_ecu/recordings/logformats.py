@@ -54,6 +54,7 @@ __all__ = [
     "LogFormat",
     "ReadStats",
     "Timeline",
+    "continues_from",
     "log_format",
     "read_frames",
     "write_log",
@@ -214,6 +215,8 @@ def _python_can_reader(
                 close = getattr(source, "close", None)
                 if close is not None:
                     close()
+            if reader is None:
+                gc.collect()  # a half-built reader in a reference cycle goes now, quietly
         if reader is None:
             return
         n = 0
@@ -269,7 +272,6 @@ def _quiet_destructors() -> Iterator[None]:
     try:
         yield
     finally:
-        gc.collect()  # a half-built reader in a reference cycle goes now, under the hook
         sys.unraisablehook = previous
 
 
@@ -305,6 +307,16 @@ def log_format(path: str | Path) -> LogFormat:
             f"{p}: unknown log format {suffix or '(no suffix)'!r} "
             f"(known: {', '.join(sorted(LOG_FORMATS))})"
         ) from None
+
+
+def continues_from(suspect: float, last: float, after: Iterable[float], limit: float) -> bool:
+    """Whether the times ``after`` a suspect time carry on from it rather than from ``last``
+    (more of them within ``limit`` after the suspect than within ``limit`` after ``last``):
+    then the suspect begins a discontinuity, else it is one bad time."""
+    times = list(after)
+    old = sum(last <= t <= last + limit for t in times)
+    new = sum(suspect <= t <= suspect + limit for t in times)
+    return new > old
 
 
 class Timeline:
@@ -357,11 +369,8 @@ class Timeline:
         self._suspect, self._after = None, deque()
         last, limit = self.last_ns, self._limit
         s = suspect.t_ns + self.shift_ns
-        times = [f.t_ns + self.shift_ns for f in after]
-        old = sum(last <= t <= last + limit for t in times)
-        new = sum(s <= t <= s + limit for t in times)
         stats = self._stats
-        if new > old:
+        if continues_from(s, last, [f.t_ns + self.shift_ns for f in after], limit):
             if s > last:
                 gap = (s - last) / NS_PER_S
             else:  # the clock was reset: follow the frames before, after a pause over the limit

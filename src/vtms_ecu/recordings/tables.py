@@ -14,6 +14,15 @@ The generic form (the columns of the ``generic`` preset, units in the names):
 ``coolant_engine_out_degC`` measured coolant temperature at the engine outlet (optional)
 ========================== =========================================================
 
+Every table is checked by :func:`check_table` before it is used (import and calibration): times
+and values must be finite and physically possible (:data:`PHYSICAL_RANGES`), times increasing.
+What can be repaired is repaired and reported, one line per cause (``df.attrs["repairs"]`` and
+a warning): a value outside its range is dropped, a row with one bad time (non-finite, or a
+single step back or far ahead that the following rows do not confirm) is dropped, rows
+repeating the time of the row before keep the last. What cannot is a one-line DataError: a
+clock reset in the middle (two recordings in one file), too many rows out of order, fewer
+than two distinct times.
+
 A preset is a function ``(path, vehicle, options) -> DataFrame`` in :data:`PRESETS`. Column names
 are matched after normalisation (case, spaces, units in brackets or parentheses, mis-decoded
 degree signs are ignored) against a list of spellings that includes the misspellings found in
@@ -22,7 +31,9 @@ real files. A missing column is a :class:`~vtms_ecu.errors.DataError` naming it 
 
 from __future__ import annotations
 
+import logging
 import re
+import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
@@ -30,11 +41,21 @@ import numpy as np
 import pandas as pd
 
 from vtms_ecu.errors import DataError
+from vtms_ecu.safeio import open_regular
 from vtms_ecu.vehicle import Vehicle
 
 from .airflow import air_flow_from_load, bmep_from_air_flow
+from .logformats import LOOKAHEAD, continues_from
 
-__all__ = ["GENERIC_COLUMNS", "OPTIONAL_COLUMNS", "PRESETS", "read_recording"]
+__all__ = [
+    "GENERIC_COLUMNS",
+    "OPTIONAL_COLUMNS",
+    "PHYSICAL_RANGES",
+    "PRESETS",
+    "check_table",
+    "read_recording",
+]
+_log = logging.getLogger(__name__)
 
 GENERIC_COLUMNS = (
     "time_s",
@@ -63,6 +84,103 @@ MAX_GAP_S = 30.0
 OVERRUN_DECEL_M_S2 = 0.2
 #: Window of the speed slope that decides it [s] (1 km/h speed resolution at ~1 Hz).
 ACCEL_WINDOW_S = 6.0
+#: Physically possible values per column, in the file's units: wider than any car on any road
+#: (and inside the DBC ranges the import encodes to). Outside: a fault of the logger or file.
+PHYSICAL_RANGES: dict[str, tuple[float, float]] = {
+    "engine_speed_rpm": (0.0, 12_000.0),
+    "bmep_bar": (-10.0, 40.0),
+    "vehicle_speed_kmh": (0.0, 400.0),
+    "ambient_temp_degC": (-50.0, 60.0),
+    "engine_running": (0.0, 1.0),
+    "coolant_pump_duty_pct": (0.0, 100.0),
+    "fan_duty_pct": (0.0, 100.0),
+    "coolant_engine_out_degC": (-50.0, 150.0),  # pressurised coolant boils near 130 degC
+    "coolant_radiator_out_degC": (-50.0, 150.0),
+    "oil_temp_degC": (-50.0, 200.0),
+    # the OBD presets' raw columns, before BMEP is estimated from them
+    "load_pct": (0.0, 100.0),
+    "maf_g_s": (0.0, 2000.0),
+    "intake_air_degC": (-50.0, 150.0),
+    "pedal_pct": (0.0, 100.0),
+}
+#: A step in time_s longer than this is judged by the rows after it (one bad time, or a gap).
+TIME_LEAP_S = 3600.0
+#: More rows than this share out of order: the table is not in time order at all.
+MAX_OUT_OF_ORDER_SHARE = 0.05
+
+
+def check_table(df: pd.DataFrame, name: str | Path) -> pd.DataFrame:
+    """The table with bad values and times repaired and reported, or a DataError (see the
+    module docstring). Idempotent: a checked table comes back unchanged, with no repair."""
+    repairs: list[str] = list(df.attrs.get("repairs", ()))
+    df = df.copy()
+    for column, (lo, hi) in PHYSICAL_RANGES.items():
+        if column not in df.columns:
+            continue
+        values = pd.to_numeric(df[column], errors="coerce").to_numpy(float)
+        bad = ~np.isnan(values) & ~((values >= lo) & (values <= hi))  # inf, 1e308, -3000 rpm
+        if bad.any():
+            worst = values[bad][np.argmax(np.abs(values[bad]))]
+            repairs.append(
+                f"{name}: {column}: {int(bad.sum())} value(s) outside [{lo:g}, {hi:g}] "
+                f"dropped (e.g. {worst:g})"
+            )
+            df[column] = np.where(bad, np.nan, values)
+    if "time_s" in df.columns:
+        df = _check_times(df, name, repairs)
+    for line in repairs[len(df.attrs.get("repairs", ())) :]:
+        _log.warning("%s", line)
+    df.attrs["repairs"] = repairs
+    return df
+
+
+def _check_times(df: pd.DataFrame, name: str | Path, repairs: list[str]) -> pd.DataFrame:
+    t = pd.to_numeric(df["time_s"], errors="coerce").to_numpy(float)
+    finite = np.isfinite(t)
+    if (~finite & ~np.isnan(t)).any():
+        repairs.append(
+            f"{name}: time_s: {int((~finite & ~np.isnan(t)).sum())} row(s) not finite dropped"
+        )
+    df, t = df.loc[finite], t[finite]
+    keep = np.ones(len(t), dtype=bool)
+    causes = {"backwards": 0, "leap": 0}
+    last: float | None = None
+    for i, ti in enumerate(t.tolist()):
+        if last is None or last <= ti <= last + TIME_LEAP_S:
+            last = ti
+            continue
+        after = t[i + 1 : i + 1 + LOOKAHEAD].tolist()
+        if continues_from(ti, last, after, TIME_LEAP_S):
+            if ti < last:
+                raise DataError(
+                    f"{name}: time_s goes back from {last:g} s to {ti:g} s at data row {i + 1} "
+                    "and carries on from there (a clock reset: two recordings in one file?); "
+                    "split the file there"
+                )
+            last = ti  # a gap: the rows go on after it
+        else:
+            keep[i] = False
+            causes["backwards" if ti < last else "leap"] += 1
+    dropped = int((~keep).sum())
+    if dropped > MAX_OUT_OF_ORDER_SHARE * len(t):
+        raise DataError(
+            f"{name}: time_s is not increasing: {dropped} of {len(t)} rows out of order"
+        )
+    for cause, n in causes.items():
+        if n:
+            repairs.append(f"{name}: time_s: {n} row(s) with one bad time ({cause}) dropped")
+    df, t = df.loc[keep], t[keep]
+    rows = len(df)
+    repeated = np.concatenate((np.diff(t) == 0, [False]))  # the last of a run is kept
+    if repeated.any():
+        repairs.append(
+            f"{name}: time_s: {int(repeated.sum())} row(s) repeat the time of the next; "
+            "the last of each run kept"
+        )
+        df = df.loc[~repeated]
+    if df["time_s"].nunique() < 2:
+        raise DataError(f"{name}: time_s has fewer than two distinct times in {rows} rows")
+    return df.reset_index(drop=True)
 
 
 def _norm(name: str) -> str:
@@ -71,15 +189,20 @@ def _norm(name: str) -> str:
 
 
 def _read_csv(path: Path) -> pd.DataFrame:
+    repairs = []
     try:
-        # index_col=False: a trailing comma on every row must not turn column 0 into the index.
-        df = pd.read_csv(
-            path,
-            skipinitialspace=True,
-            index_col=False,
-            encoding="utf-8",
-            encoding_errors="replace",
-        )
+        with open_regular(path) as f, warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", pd.errors.ParserWarning)
+            # index_col=False: a trailing comma on every row must not make column 0 the index.
+            df = pd.read_csv(
+                f,
+                skipinitialspace=True,
+                index_col=False,
+                encoding="utf-8",
+                encoding_errors="replace",
+            )
+        if any(issubclass(w.category, pd.errors.ParserWarning) for w in caught):
+            repairs.append(f"{path}: rows with more fields than the header: the extra dropped")
     except FileNotFoundError:
         raise DataError(f"{path}: no such file") from None
     except (OSError, ValueError, pd.errors.ParserError) as exc:
@@ -88,6 +211,7 @@ def _read_csv(path: Path) -> pd.DataFrame:
     df = df.loc[:, [c for c in df.columns if not str(c).startswith("Unnamed")]]
     if df.empty:
         raise DataError(f"{path}: the table has no rows")
+    df.attrs["repairs"] = repairs
     return df
 
 
@@ -112,7 +236,9 @@ def _pick(
         raise DataError(
             f"{path}: missing column(s) {', '.join(missing)}; columns found: {list(df.columns)}"
         )
-    return pd.DataFrame(out)
+    picked = pd.DataFrame(out)
+    picked.attrs = dict(df.attrs)
+    return picked
 
 
 def _hold(df: pd.DataFrame) -> pd.DataFrame:
@@ -132,18 +258,22 @@ def _hold(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def _finish(df: pd.DataFrame, path: Path) -> pd.DataFrame:
-    """Forward-fill sparse rows, drop the rows before every column has a value, sort by time."""
+    """Check (:func:`check_table`), forward-fill sparse rows, drop the rows before every column
+    has a value, times from the first row."""
+    df = check_table(df, path)
+    repairs = df.attrs["repairs"]
     df = _hold(df)
     required = [c for c in GENERIC_COLUMNS if c in df.columns]
     df = df.dropna(subset=required).reset_index(drop=True)
     if len(df) < 2:
         raise DataError(f"{path}: fewer than two rows with all of {required}")
-    df = df.sort_values("time_s", kind="stable").drop_duplicates("time_s", keep="last")
     df["time_s"] = df["time_s"] - df["time_s"].iloc[0]
     if "engine_running" not in df.columns:
         df["engine_running"] = (df["engine_speed_rpm"] >= RUNNING_MIN_RPM).astype(float)
     cols = [c for c in (*GENERIC_COLUMNS, *OPTIONAL_COLUMNS) if c in df.columns]
-    return df.loc[:, cols].reset_index(drop=True)
+    out = df.loc[:, cols].reset_index(drop=True)
+    out.attrs["repairs"] = repairs
+    return out
 
 
 def _generic(path: Path, vehicle: Vehicle | None, options: Mapping[str, float]) -> pd.DataFrame:
@@ -186,8 +316,8 @@ def _carobd(path: Path, vehicle: Vehicle | None, options: Mapping[str, float]) -
         "intake_air_degC": ("intake_air_temp", "intake_air_temperature"),
     }
     df = _pick(_read_csv(path), path, wanted, ("coolant_engine_out_degC", "intake_air_degC"))
+    df = check_table(df, path)  # before BMEP is estimated from the raw values
     df = _hold(df).dropna(subset=["time_s", "engine_speed_rpm", "load_pct"])
-    df = df.drop_duplicates("time_s", keep="last")
     rpm = df["engine_speed_rpm"].to_numpy(float)
     mdot = air_flow_from_load(df["load_pct"].to_numpy(float) / 100, rpm * RPM_TO_RAD_S, v)
     df["bmep_bar"] = _bmep_bar(mdot, rpm, v, options)
@@ -255,6 +385,7 @@ def _kit_seat_leon(
     }
     df = _pick(_read_csv(path), path, wanted, ("coolant_engine_out_degC", "pedal_pct"))
     df["time_s"] = _clock_to_s(df.pop("clock"), path)
+    df = check_table(df, path)  # before BMEP is estimated from the raw values
     df = _hold(df).dropna(subset=["engine_speed_rpm", "maf_g_s"])
     rpm = df["engine_speed_rpm"].to_numpy(float)
     bmep = _bmep_bar(df["maf_g_s"].to_numpy(float) / 1e3, rpm, v, options)
