@@ -1,8 +1,8 @@
 """The fuzz suite's budget: a fixed, derandomised profile in CI, a long one on request.
 
-``VTMS_FUZZ=long pytest tests/fuzz`` runs 50 times the examples with fresh random draws (about
-25 min here); plain ``pytest`` runs the same examples every time in well under a minute
-(tests/fuzz took 32 s on the shared 2-core box: ``pytest tests/fuzz --durations=0``).
+``VTMS_FUZZ=long pytest tests/fuzz`` runs 50 times the examples with fresh random draws; plain
+``pytest`` runs the same examples every time, within a budget of 60 s (tests/fuzz took 31 s on
+the shared 2-core box: ``pytest tests/fuzz -p no:cacheprovider``).
 """
 
 from __future__ import annotations
