@@ -39,6 +39,7 @@ nav:
       - The CAN contract: can-contract.md
       - Plausibility and fallback: supervision.md
       - Warm start and the state file: warm-start.md
+      - Bad input, files and limits: bad-input.md
   - Thermal and calibration:
       - The model and its physics: model.md
       - Import and replay: replay.md
