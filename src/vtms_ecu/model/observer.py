@@ -17,6 +17,13 @@ finite differences (12 extra steps), refreshed every ``relinearise_s`` or at onc
 operating regime changes (engine on/off, coolant flow starting or stopping). Between refreshes
 each tick costs one covariance propagation and one scalar update (see ``vtms-ecu bench
 observer`` for the cost). Pure numpy: no clock, no I/O.
+
+Given the vehicle file's :class:`~vtms_ecu.model.uncertainty.Uncertainty`, the covariance also
+carries what the sensor cannot correct: the sensitivity of the state to each adjustable
+parameter (model/covariance.py), its Jacobian ``G = d x1 / d p`` by finite differences of
+Model.step with the parameter perturbed through model/adjust.apply (one precompiled model per
+parameter), refreshed with F; the wall-heat scale's column is the heat-bias column, every tick.
+The gain, hence the estimate, does not depend on it; :meth:`Observer.variance` does.
 """
 
 from __future__ import annotations
@@ -27,9 +34,12 @@ from typing import NamedTuple
 
 import numpy as np
 
+from vtms_ecu.model.adjust import BY_NAME, apply
+from vtms_ecu.model.covariance import ErrorCovariance, prior_factor
 from vtms_ecu.model.linalg import FloatArray
 from vtms_ecu.model.network import Inputs, Model, State, StepInfo
 from vtms_ecu.model.params import ENGINE_OUTLET, N_NODES, NODE_INDEX, RADIATOR, SOLIDS
+from vtms_ecu.model.uncertainty import Uncertainty
 
 __all__ = ["Observer", "ObserverParams", "ObserverStep", "hot_state", "reinitialise"]
 
@@ -54,6 +64,7 @@ class ObserverParams:
     innovation_gate_sigma: float = 5.0  # larger innovations are not used (supervision judges)
     relinearise_s: float = 5.0  # plus at once when the engine or the coolant flow starts/stops
     fd_delta_K: float = 0.05
+    fd_delta_sigma: float = 0.25  # a parameter's finite-difference step, in its prior 1-sigma
 
 
 class ObserverStep(NamedTuple):
@@ -69,9 +80,20 @@ class ObserverStep(NamedTuple):
 
 
 class Observer:
-    """A Kalman filter around :meth:`Model.step`; call :meth:`step` once per tick."""
+    """A Kalman filter around :meth:`Model.step`; call :meth:`step` once per tick.
 
-    def __init__(self, model: Model, params: ObserverParams | None = None) -> None:
+    With ``uncertainty`` (the vehicle file's) the covariance carries the parameters' part too.
+    """
+
+    #: The parameter whose Jacobian column is the heat-bias column (refreshed every tick).
+    HEAT_SCALE = "heat_input_scale"
+
+    def __init__(
+        self,
+        model: Model,
+        params: ObserverParams | None = None,
+        uncertainty: Uncertainty | None = None,
+    ) -> None:
         self.model = model
         self.params = p = params or ObserverParams()
         n = N_NODES + (1 if p.estimate_heat_bias else 0)
@@ -82,16 +104,37 @@ class Observer:
         q_full[:N_NODES] = q
         if p.estimate_heat_bias:
             q_full[N_NODES] = p.heat_bias_std_per_sqrt_s**2
-        self._q_rate = q_full  # variance per second
         self._capacity = np.array(model.params.capacity_J_per_K, dtype=np.float64)
         split = np.zeros(N_NODES)
         for node, share in model.params.heat_input.split:
             split[node] += share
         self._split_per_C = split / self._capacity  # K per J into each wall-heat node
+        # The consider parameters: L (prior factor), one perturbed model per parameter.
+        self._fd_models: tuple[tuple[int, Model, float], ...] = ()
+        factor = np.zeros((0, 0))
+        self._heat_row: FloatArray | None = None
+        if uncertainty is not None:
+            factor = prior_factor(uncertainty.covariance())
+            fd = []
+            for j, prior in enumerate(uncertainty.priors):
+                if prior.std <= 0.0 or not np.any(factor[j]):
+                    continue
+                if prior.name == self.HEAT_SCALE:
+                    self._heat_row = factor[j].copy()
+                    continue
+                delta = p.fd_delta_sigma * prior.std
+                values = {prior.name: BY_NAME[prior.name].start + delta}
+                fd.append((j, Model(apply(model.params, values)), delta))
+            self._fd_models = tuple(fd)
+        self._factor = factor
+        r = factor.shape[1]
+        self._cov = ErrorCovariance(q_full, r, p.max_std_K, N_NODES)
+        self._gl_fd = np.zeros((n, r))  # G L of the finite-difference parameters
+        self._gl = np.zeros((n, r))  # G L of this step
+        self._bias_full = np.zeros(n)
         self._h = np.zeros(n)
         self._h[p.measured_node] = 1.0
         self.theta = 0.0
-        self._p: FloatArray = np.eye(n)
         self._f: FloatArray | None = None
         self._f_age_s = math.inf
         self._regime: tuple[bool, bool] | None = None
@@ -100,22 +143,37 @@ class Observer:
         self.linearisations = 0
         self.reset()
 
-    def reset(self, keep_heat_bias: bool = False) -> None:
-        """Forget the covariance (after a re-initialisation): the state is uncertain again."""
+    @property
+    def considers_parameters(self) -> bool:
+        """True if the covariance carries the vehicle file's parameter uncertainty."""
+        return self._factor.shape[1] > 0
+
+    def reset(self, keep_heat_bias: bool = False, std_K: FloatArray | None = None) -> None:
+        """Forget the covariance (after a re-initialisation): the state is uncertain again.
+
+        ``std_K`` (per node) replaces the default initial std where it is larger: a state
+        started without knowing the engine's history is that uncertain.
+        """
         p = self.params
         diag = np.full(self._n, p.initial_std_K**2)
         diag[RADIATOR] = (2.0 * p.initial_std_K) ** 2  # the radiator is far from the sensor
+        if std_K is not None:
+            diag[:N_NODES] = np.maximum(diag[:N_NODES], np.square(std_K))
         if p.estimate_heat_bias:
             diag[N_NODES] = 0.1**2
             if not keep_heat_bias:
                 self.theta = 0.0
-        self._p = np.diag(diag)
+        self._cov.reset(diag)
         self._f = None
 
     @property
     def std_K(self) -> FloatArray:
-        """Standard deviation of each node temperature as the filter sees it."""
-        return np.sqrt(np.diag(self._p)[:N_NODES])
+        """Standard deviation of each node temperature as the filter sees it (noise part)."""
+        return np.sqrt(self._cov.noise_variance(list(range(N_NODES))))
+
+    def variance(self, nodes: list[int]) -> FloatArray:
+        """Total variance [K^2] of the nodes: the filter's own plus the parameters' part."""
+        return self._cov.variance(nodes)
 
     def step(
         self, state: State, inputs: Inputs, dt_s: float, measured_K: float | None
@@ -126,21 +184,31 @@ class Observer:
         x1 = new.x.copy()
         n = N_NODES
         bias = p.estimate_heat_bias
-        if bias:
-            bias_dx = (dt_s * info.wall_heat_W) * self._split_per_C
-            if self.theta != 0.0:
-                x1[:n] += self.theta * bias_dx
+        bias_dx = (dt_s * info.wall_heat_W) * self._split_per_C
+        if bias and self.theta != 0.0:
+            x1[:n] += self.theta * bias_dx
         regime = (bool(inputs.engine_running), info.mdot_coolant_kg_s > 1e-4)
         self._f_age_s += dt_s
         if self._f is None or regime != self._regime or self._f_age_s >= p.relinearise_s:
             self._f = self._jacobian(state, inputs, dt_s, new)
+            if self._fd_models:
+                self._parameter_jacobian(state, inputs, dt_s, new)
             self._regime = regime
             self._f_age_s = 0.0
         f = self._f
         if bias:
             f[:n, n] = bias_dx  # d x1 / d theta at the current wall heat
-        cov = f @ self._p @ f.T
-        cov.flat[:: self._n + 1] += self._q_rate * dt_s
+        gl = None
+        if self.considers_parameters:
+            gl = self._gl
+            if self._heat_row is not None:
+                self._bias_full[:n] = bias_dx  # d x1 / d heat_input_scale, this step
+                np.multiply(self._bias_full[:, None], self._heat_row[None, :], out=gl)
+                gl += self._gl_fd
+            else:
+                gl[:] = self._gl_fd
+        cov = self._cov
+        cov.predict(f, dt_s, gl)
         m = p.measured_node
         predicted = float(x1[m])
         innovation = math.nan
@@ -148,29 +216,21 @@ class Observer:
         correction_J = 0.0
         if measured_K is not None and math.isfinite(measured_K):
             innovation = measured_K - predicted
-            h_p = cov[m].copy()  # H P (H selects one row)
-            s = float(h_p[m]) + p.measurement_std_K**2
+            s = float(cov.p[m, m]) + p.measurement_std_K**2
             if innovation * innovation <= p.innovation_gate_sigma**2 * s:
-                gain = h_p / s
+                gain = cov.update(m, s)
                 dx = gain * innovation
                 x1[:n] += dx[:n]
                 correction_J = float(self._capacity @ dx[:n])
                 if bias:
                     lim = p.heat_bias_limit
                     self.theta = min(max(self.theta + float(dx[n]), -lim), lim)
-                cov -= gain[:, None] * h_p[None, :]
                 corrected = True
                 self.updates += 1
             else:
                 self.rejected += 1
         if not corrected or self.updates % 64 == 0:
-            cov = 0.5 * (cov + cov.T)  # round-off keeps it symmetric only so long
-            var = cov.diagonal()
-            cap = p.max_std_K**2
-            if var[:n].max() > cap:
-                scale = np.sqrt(np.minimum(cap / np.maximum(var, 1e-300), 1.0))
-                cov = cov * np.outer(scale, scale)
-        self._p = cov
+            cov.condition()
         out = State(x1, new.pellet_K, new.opening, new.fan_on)
         return ObserverStep(out, info, predicted, innovation, corrected, correction_J, self.theta)
 
@@ -188,6 +248,16 @@ class Observer:
             f[:N_NODES, j] = (moved.x[:N_NODES] - base.x[:N_NODES]) / d
         self.linearisations += 1
         return f
+
+    def _parameter_jacobian(self, state: State, inputs: Inputs, dt_s: float, base: State) -> None:
+        """G L of the finite-difference parameters: d x1 / d p_j from the perturbed models."""
+        gl = self._gl_fd
+        gl[:] = 0.0
+        x0 = base.x[:N_NODES]
+        for j, model, delta in self._fd_models:
+            moved, _ = model.step(state, inputs, dt_s)
+            column = (moved.x[:N_NODES] - x0) / delta
+            gl[:N_NODES] += column[:, None] * self._factor[j][None, :]
 
 
 def reinitialise(state: State | None, temp_K: float) -> State:

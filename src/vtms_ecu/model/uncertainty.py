@@ -16,14 +16,22 @@ posterior), and per published virtual temperature the sigma above which it is on
     [uncertainty.limits_K]
     valve_bridge = 10.0
 
-A file without the section (or without a parameter) gets the defaults below, each with its
-source; the section is validated like every other, and an unknown key names itself.
+    [uncertainty.structure.valve_bridge]   # optional, per output: what no parameter explains
+    std_K = 3.0            # a constant part [K]
+    lead_fraction = 0.15   # a part proportional to the output's lead over the engine-out coolant
+    source = "independent plant, tuning routes: ..."
+
+The structure term is the model-structure error left when every parameter is right (a heat
+path the network lumps, a gas-side law it does not have); it adds in quadrature to the
+observer's and the parameters' variance (docs/sigma.md). A file without the section (or
+without a parameter or an output) gets the defaults below, each with its source; the section
+is validated like every other, and an unknown key names itself.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -31,18 +39,24 @@ from vtms_ecu.errors import ConfigError
 from vtms_ecu.model.adjust import BY_NAME, PARAMETERS
 from vtms_ecu.model.fields import Table
 from vtms_ecu.model.linalg import FloatArray
+from vtms_ecu.model.params import ENGINE_OUTLET, HEAD_JACKET, OIL, VALVE_BRIDGE
 
 __all__ = [
     "DEFAULT_LIMITS_K",
     "DEFAULT_PRIORS",
+    "DEFAULT_STRUCTURE",
     "OUTPUTS",
+    "OUTPUT_NODES",
     "ParameterPrior",
+    "StructureError",
     "Uncertainty",
     "uncertainty_from_table",
 ]
 
 #: The published virtual temperatures that carry a sigma (the qualifier names' stems).
 OUTPUTS = ("stagnant_coolant", "valve_bridge", "coolant_engine_out_model", "oil")
+#: The model node of each output, OUTPUTS order.
+OUTPUT_NODES = (HEAD_JACKET, VALVE_BRIDGE, ENGINE_OUTLET, OIL)
 
 
 @dataclass(frozen=True)
@@ -76,12 +90,44 @@ DEFAULT_LIMITS_K: Mapping[str, float] = {
 
 
 @dataclass(frozen=True)
+class StructureError:
+    """The model-structure error of one output: 1-sigma = hypot(std_K, lead_fraction * lead).
+
+    ``lead`` is the output's temperature minus the engine-out coolant's (absolute) [K].
+    """
+
+    output: str
+    std_K: float
+    lead_fraction: float
+    source: str
+
+
+_DEFAULT_STRUCTURE_SOURCE = "default structure error of a vehicle file that states none"
+#: (std_K, lead_fraction) of each output for a file that does not state its own.
+DEFAULT_STRUCTURE: Mapping[str, tuple[float, float]] = {
+    "stagnant_coolant": (1.0, 0.25),
+    "valve_bridge": (3.0, 0.25),
+    "coolant_engine_out_model": (0.5, 0.0),
+    "oil": (2.0, 0.10),
+}
+
+
+def _default_structure() -> tuple[StructureError, ...]:
+    return tuple(
+        StructureError(name, *DEFAULT_STRUCTURE[name], _DEFAULT_STRUCTURE_SOURCE)
+        for name in OUTPUTS
+    )
+
+
+@dataclass(frozen=True)
 class Uncertainty:
-    """Parameter priors (PARAMETERS order), their correlation and the per-output sigma limits."""
+    """Parameter priors (PARAMETERS order), their correlation, the per-output sigma limits and
+    the per-output structure error (OUTPUTS order)."""
 
     priors: tuple[ParameterPrior, ...]
     correlation: tuple[tuple[float, ...], ...]  # over `priors`, symmetric, unit diagonal
     limits_K: Mapping[str, float]
+    structure: tuple[StructureError, ...] = field(default_factory=_default_structure)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -144,10 +190,25 @@ def uncertainty_from_table(t: Table | None) -> Uncertainty:
         for name in OUTPUTS:
             limits[name] = lim_t.number(name, 0.0, 500.0, default=limits[name], lo_open=True)
         lim_t.finish(ignore=("note",))
+    structure = []
+    st_t = t.optional_table("structure") if t is not None else None
+    for name in OUTPUTS:
+        std_K, fraction = DEFAULT_STRUCTURE[name]
+        source = _DEFAULT_STRUCTURE_SOURCE
+        entry = st_t.optional_table(name) if st_t is not None else None
+        if entry is not None:
+            std_K = entry.number("std_K", 0.0, 100.0)
+            fraction = entry.number("lead_fraction", 0.0, 2.0, default=0.0)
+            source = entry.string("source")
+            entry.finish(ignore=("note",))
+        structure.append(StructureError(name, std_K, fraction, source))
+    if st_t is not None:
+        st_t.finish()
     if t is not None:
         t.finish(ignore=("note",))
     return Uncertainty(
         priors=tuple(priors),
         correlation=tuple(tuple(float(x) for x in row) for row in corr),
         limits_K=limits,
+        structure=tuple(structure),
     )
