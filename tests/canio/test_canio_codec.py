@@ -23,6 +23,7 @@ from vtms_ecu.canio.dbc import (
     COOLANT_PUMP_MECHANICAL,
     INPUT_MESSAGES,
     e2e_data_id,
+    not_available_value,
 )
 from vtms_ecu.canio.e2e import E2EChecker, E2EStatus
 from vtms_ecu.canio.faults import FaultFlag, Qualifier, ServiceMode
@@ -326,6 +327,7 @@ def test_output_messages_round_trip(db):
         "StagnantCoolantTempQual": Qualifier.VALID,
         "ValveBridgeTempQual": Qualifier.DEGRADED,
         "CoolantTempEngineOutModelQual": Qualifier.SUBSTITUTE,
+        "OilTempModelQual": Qualifier.NOT_AVAILABLE,
         "ServiceMode": ServiceMode.FALLBACK,
         "FaultFlags": int(FaultFlag.LOOP_OVERRUN | FaultFlag.INPUT_COMBINATION_IMPLAUSIBLE),
         **to_dbc({"loop_lag_s": 0.01234})["VirtualTempStatus"],
@@ -343,6 +345,32 @@ def test_output_messages_round_trip(db):
             step = message.get_signal_by_name(signal).scale
             assert decoded[signal] == pytest.approx(value, abs=0.5 * step + 1e-9), signal
     assert decoded["LoopLag"] == pytest.approx(12.3)
+
+
+def test_sigma_message_round_trip_with_not_available(db):
+    message = db.get_message_by_name("VirtualTempSigma")
+    assert (message.frame_id, message.cycle_time, e2e_data_id(message)) == (0x320, 100, 4896)
+    na = not_available_value(message.get_signal_by_name("ValveBridgeTempSigma"))
+    values = {
+        "StagnantCoolantTempSigma": 0.0,
+        "ValveBridgeTempSigma": na,
+        "CoolantTempEngineOutModelSigma": 0.44,
+        "OilTempModelSigma": 819.0,
+    }
+    frame = make_encoder(db, "VirtualTempSigma").encode(values)
+    assert E2EChecker(e2e_data_id(message), 8).check(frame) is E2EStatus.INITIAL
+    raw = message.decode(frame, decode_choices=False, scaling=False)
+    assert raw["ValveBridgeTempSigma"] == 8191  # the documented NotAvailable raw value
+    named = message.decode(frame)
+    assert str(named["ValveBridgeTempSigma"]) == "NotAvailable"
+    scaled = message.decode(frame, decode_choices=False)
+    assert scaled["CoolantTempEngineOutModelSigma"] == pytest.approx(0.4)  # 0.1 K resolution
+    assert scaled["OilTempModelSigma"] == pytest.approx(819.0)
+    # The top of the range is a value; anything between it and NotAvailable is refused.
+    with pytest.raises(EncodeError, match="ValveBridgeTempSigma"):
+        make_encoder(db, "VirtualTempSigma").encode({**values, "ValveBridgeTempSigma": 819.05})
+    with pytest.raises(EncodeError, match="OilTempModelSigma"):
+        make_encoder(db, "VirtualTempSigma").encode({**values, "OilTempModelSigma": -0.1})
 
 
 def test_si_conversions():

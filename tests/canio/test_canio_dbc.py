@@ -14,12 +14,14 @@ from vtms_ecu.canio.dbc import (
     CONTRACT_SIGNALS,
     INPUT_MESSAGES,
     OUTPUT_MESSAGES,
+    SIGMA_SIGNALS,
     contract_problems,
     counter_signal_name,
     crc_signal_name,
     default_dbc_path,
     e2e_data_id,
     load_database,
+    not_available_value,
 )
 from vtms_ecu.canio.faults import FaultFlag, Qualifier, ServiceMode, enum_member_name
 from vtms_ecu.errors import DbcError
@@ -32,6 +34,7 @@ CYCLE_TIMES_MS = {
     "CoolantData": 100,
     "VirtualTemps": 100,
     "VirtualTempStatus": 100,
+    "VirtualTempSigma": 100,
 }
 UNITS = {
     "EngineSpeed": "rpm",
@@ -46,6 +49,10 @@ UNITS = {
     "CoolantTempEngineOutModel": "degC",
     "OilTempModel": "degC",
     "LoopLag": "ms",
+    "StagnantCoolantTempSigma": "K",
+    "ValveBridgeTempSigma": "K",
+    "CoolantTempEngineOutModelSigma": "K",
+    "OilTempModelSigma": "K",
 }
 
 
@@ -152,7 +159,12 @@ def test_coolant_pump_names_its_mechanical_value(db):
 
 def test_status_value_tables_agree_with_the_enums(db):
     status = db.get_message_by_name("VirtualTempStatus")
-    for name in ("StagnantCoolantTempQual", "ValveBridgeTempQual", "CoolantTempEngineOutModelQual"):
+    for name in (
+        "StagnantCoolantTempQual",
+        "ValveBridgeTempQual",
+        "CoolantTempEngineOutModelQual",
+        "OilTempModelQual",
+    ):
         choices = status.get_signal_by_name(name).choices
         assert {int(k): enum_member_name(str(v)) for k, v in choices.items()} == {
             q.value: q.name for q in Qualifier
@@ -281,6 +293,28 @@ def test_dbc_with_an_extra_output_signal(tmp_path):
         ),
     )
     with pytest.raises(DbcError, match=r"unexpected signal VirtualTempStatus\.Spare"):
+        load_database(path)
+
+
+def test_every_virtual_temperature_has_a_sigma_with_a_not_available_value(db):
+    temps = db.get_message_by_name("VirtualTemps")
+    sigma = db.get_message_by_name("VirtualTempSigma")
+    assert set(SIGMA_SIGNALS) == {s.name for s in temps.signals[2:]}
+    for temp_name, sigma_name in SIGMA_SIGNALS.items():
+        temp, signal = temps.get_signal_by_name(temp_name), sigma.get_signal_by_name(sigma_name)
+        # The same placement and resolution as the temperature it belongs to.
+        assert (signal.start, signal.length, signal.scale) == (temp.start, temp.length, temp.scale)
+        assert {int(k): str(v) for k, v in signal.choices.items()} == {8191: "NotAvailable"}
+        assert not_available_value(signal) == pytest.approx(819.1)
+        assert signal.maximum < not_available_value(signal)
+        assert f"1-sigma of {temp_name};" in signal.comment
+
+
+def test_dbc_whose_sigma_lacks_its_not_available_value(tmp_path):
+    path = edited_dbc(
+        tmp_path, lambda t: t.replace('VAL_ 800 ValveBridgeTempSigma 8191 "NotAvailable" ;\n', "")
+    )
+    with pytest.raises(DbcError, match=r"VirtualTempSigma\.ValveBridgeTempSigma must be in K .*"):
         load_database(path)
 
 

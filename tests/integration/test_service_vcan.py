@@ -28,8 +28,9 @@ pytestmark = [
 
 SRC = Path(__file__).resolve().parents[2] / "src"
 CHANNEL = "vcan0"
-#: Output frames to record: 3 s of each message at 100 ms.
-N_OUTPUT_FRAMES = 60
+#: Output messages, and the frames to record: 3 s of each message at 100 ms.
+OUTPUTS = ("VirtualTemps", "VirtualTempStatus", "VirtualTempSigma")
+N_OUTPUT_FRAMES = 30 * len(OUTPUTS)
 #: EngineData at 2000 rpm with a CRC byte that is not the right one (that would be 0x1A).
 BAD_CRC_FRAME = "0001401F2003FFFF"
 
@@ -128,7 +129,7 @@ def bus_session():
         startup_s = time.monotonic() - t_start
         # Past the engine stop early in the cycle and the 2 s recovery after it.
         _candump("310:7FF", count=50)
-        frames = _candump("300:7FF", "310:7FF", count=N_OUTPUT_FRAMES)
+        frames = _candump("300:7FF", "310:7FF", "320:7FF", count=N_OUTPUT_FRAMES)
         # Three EngineData frames with a wrong CRC, between the vehicle's good ones.
         for _ in range(3):
             subprocess.run(["cansend", CHANNEL, f"100#{BAD_CRC_FRAME}"], check=True, timeout=10)
@@ -157,10 +158,10 @@ def _periods_ms(stamps: list[float]) -> list[float]:
 def test_outputs_every_100_ms(bus_session) -> None:
     frames = bus_session["frames"]
     db = bus_session["db"]
-    for name in ("VirtualTemps", "VirtualTempStatus"):
+    for name in OUTPUTS:
         frame_id = db.get_message_by_name(name).frame_id
         stamps = [t for t, i, _ in frames if i == frame_id]
-        assert len(stamps) >= N_OUTPUT_FRAMES // 2 - 1
+        assert len(stamps) >= N_OUTPUT_FRAMES // len(OUTPUTS) - 1
         periods = _periods_ms(stamps)
         shown = " ".join(f"{p:.0f}" for p in periods)
         # The contract: the DBC cycle time +-10 %. The UML guest has one virtual CPU (shared
@@ -177,7 +178,7 @@ def test_outputs_every_100_ms(bus_session) -> None:
 
 def test_outputs_carry_valid_e2e_with_no_frame_lost(bus_session) -> None:
     db = bus_session["db"]
-    for name in ("VirtualTemps", "VirtualTempStatus"):
+    for name in OUTPUTS:
         message = db.get_message_by_name(name)
         checker = E2EChecker(e2e_data_id(message), message.length)
         statuses = [
@@ -192,7 +193,8 @@ def test_outputs_decode_to_sane_values(bus_session) -> None:
     db = bus_session["db"]
     temps = db.get_message_by_name("VirtualTemps")
     status = db.get_message_by_name("VirtualTempStatus")
-    seen = {temps.frame_id: 0, status.frame_id: 0}
+    sigma = db.get_message_by_name("VirtualTempSigma")
+    seen = {temps.frame_id: 0, status.frame_id: 0, sigma.frame_id: 0}
     for _, frame_id, data in bus_session["frames"]:
         values = db.decode_message(frame_id, data, decode_choices=False)
         seen[frame_id] += 1
@@ -202,14 +204,21 @@ def test_outputs_decode_to_sane_values(bus_session) -> None:
             assert 0.0 < values["StagnantCoolantTemp"] < 80.0
             assert values["ValveBridgeTemp"] >= values["StagnantCoolantTemp"] - 1.0
             assert 0.0 < values["OilTempModel"] < 60.0
+        elif frame_id == sigma.frame_id:
+            # The model runs: every output has a sigma (not the raw NotAvailable 819.1 K), the
+            # engine-out coolant, held by its sensor, a small one.
+            assert all(0.0 < v <= 819.0 for k, v in values.items() if k.endswith("Sigma"))
+            assert values["CoolantTempEngineOutModelSigma"] < 1.5
         else:
-            # The mode and the qualifiers agree: Normal exactly when every qualifier is
-            # valid and no fault is active. (On a loaded host the guest may miss deadlines
-            # and inputs may time out: then Degraded or Fallback with their reasons.)
+            # The mode and the qualifiers agree: Normal only with no fault, and then each
+            # qualifier Valid or (its sigma above its limit) Degraded; never Valid otherwise.
+            # (On a loaded host the guest may miss deadlines and inputs may time out: then
+            # Degraded or Fallback with their reasons.)
             quals = [values[q] for q in ("StagnantCoolantTempQual", "ValveBridgeTempQual",
-                                         "CoolantTempEngineOutModelQual")]  # fmt: skip
+                                         "CoolantTempEngineOutModelQual",
+                                         "OilTempModelQual")]  # fmt: skip
             normal = values["ServiceMode"] == 1
-            assert normal == (quals == [0, 0, 0]), str(values)
+            assert set(quals) <= ({0, 1} if normal else {1, 2}), str(values)
             assert not normal or values["FaultFlags"] == 0, str(values)
             assert values["ServiceMode"] in (1, 2, 3), str(values)  # inputs came: not Init
             # Below one period: a tick later than that skips its deadline instead.

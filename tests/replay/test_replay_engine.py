@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 import threading
 
 import can
@@ -11,6 +12,7 @@ import pandas as pd
 import pytest
 from replay_traffic import drive_table, noise_frames
 
+from vtms_ecu.canio.dbc import OUTPUT_MESSAGES, SIGMA_SIGNALS, not_available_value
 from vtms_ecu.cli.main import main
 from vtms_ecu.errors import DataError, StateFileError
 from vtms_ecu.model.network import State
@@ -119,12 +121,12 @@ def test_live_run_and_the_replay_of_its_recording_agree(db, vehicle, tmp_path):
     assert counters["rx.not_input"] == 0
     log = tmp_path / "live.blf"
     write_log(log, recorded)
-    out_ids = {db.get_message_by_name(n).frame_id for n in ("VirtualTemps", "VirtualTempStatus")}
+    out_ids = {db.get_message_by_name(n).frame_id for n in OUTPUT_MESSAGES}
     live = [f for f in recorded if f.arbitration_id in out_ids]
-    assert len(live) == 2 * 200  # 20 s of both outputs at 100 ms
+    assert len(live) == len(OUTPUT_MESSAGES) * 200  # 20 s of every output at 100 ms
     result = replay([log], ServiceCore(db, vehicle))
     replayed = []
-    for name in ("VirtualTemps", "VirtualTempStatus"):
+    for name in OUTPUT_MESSAGES:
         message = db.get_message_by_name(name)
         live_rows = [
             message.decode(f.data, decode_choices=False)
@@ -134,7 +136,11 @@ def test_live_run_and_the_replay_of_its_recording_agree(db, vehicle, tmp_path):
         for signal in live_rows[0]:
             if signal in result.table.columns:
                 replayed = result.table[signal].to_numpy()[: len(live_rows)]
-                assert list(replayed) == [row[signal] for row in live_rows], signal
+                live_values = [row[signal] for row in live_rows]
+                if signal in SIGMA_SIGNALS.values():  # the results say NaN for NotAvailable
+                    na = not_available_value(message.get_signal_by_name(signal))
+                    live_values = [math.nan if v == na else v for v in live_values]
+                np.testing.assert_array_equal(replayed, live_values, err_msg=signal)
     assert len(replayed) == 200
 
 

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from service_frames import MS, InputFrames
 
-from vtms_ecu.canio.dbc import e2e_data_id
+from vtms_ecu.canio.dbc import OUTPUT_MESSAGES, SIGMA_SIGNALS, e2e_data_id
 from vtms_ecu.canio.e2e import E2EChecker, E2EProtector, E2EStatus
 from vtms_ecu.canio.faults import FaultFlag, Qualifier, ServiceMode
 from vtms_ecu.model.network import State
@@ -34,13 +34,25 @@ def run_nominal(core: ServiceCore, inputs: InputFrames, t1_ns: int, t0_ns: int =
     return list(drive_frames(core, inputs.nominal(t0_ns, t1_ns), start_ns=t0_ns))
 
 
-def test_first_tick_publishes_both_frames_not_available(core, db) -> None:
-    out = decode(db, core.tick(0))
-    assert set(out) == {"VirtualTemps", "VirtualTempStatus"}
+def test_first_tick_publishes_every_frame_not_available(core, db) -> None:
+    frames = core.tick(0)
+    out = decode(db, frames)
+    assert set(out) == set(OUTPUT_MESSAGES)
     status = out["VirtualTempStatus"]
     assert status["ServiceMode"] == ServiceMode.INIT
-    for q in ("StagnantCoolantTempQual", "ValveBridgeTempQual", "CoolantTempEngineOutModelQual"):
+    for q in (
+        "StagnantCoolantTempQual",
+        "ValveBridgeTempQual",
+        "CoolantTempEngineOutModelQual",
+        "OilTempModelQual",
+    ):
         assert status[q] == Qualifier.NOT_AVAILABLE
+    # No model, no sigma: every sigma is the raw NotAvailable value.
+    sigma = db.get_message_by_name("VirtualTempSigma")
+    raw = next(f for f in frames if f.arbitration_id == sigma.frame_id)
+    named = sigma.decode(raw.data)
+    assert {str(named[s]) for s in SIGMA_SIGNALS.values()} == {"NotAvailable"}
+    assert all(math.isnan(x) for x in core.status().sigmas_K)
     assert not core.status().model_running
 
 
@@ -170,7 +182,7 @@ def test_outputs_at_their_cycle_with_consecutive_e2e_counters(db, vehicle, input
     core = ServiceCore(db, vehicle, dt_s=0.05)  # two ticks per 100 ms output cycle
     ticks = run_nominal(core, inputs, 2 * S)
     sent = [(t, f) for t, frames in ticks for f in frames]
-    for name in ("VirtualTemps", "VirtualTempStatus"):
+    for name in OUTPUT_MESSAGES:
         message = db.get_message_by_name(name)
         times = [t for t, f in sent if f.arbitration_id == message.frame_id]
         assert np.all(np.diff(times) == 100 * MS)
@@ -226,7 +238,7 @@ def test_same_frames_same_outputs_bit_for_bit(db, vehicle, inputs) -> None:
             ]
         )
     assert streams[0] == streams[1]
-    assert len(streams[0]) == 2 * 301
+    assert len(streams[0]) == len(OUTPUT_MESSAGES) * 301
 
 
 def test_restore_before_start_replaces_the_cold_start(core, inputs) -> None:
@@ -286,4 +298,4 @@ def test_any_payload_never_raises(db, vehicle, frame_id: int, data: bytes) -> No
     core = ServiceCore(db, vehicle)
     core.tick(0)
     core.on_data(frame_id, data, MS)
-    assert len(core.tick(100 * MS)) == 2
+    assert len(core.tick(100 * MS)) == len(OUTPUT_MESSAGES)

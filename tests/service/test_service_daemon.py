@@ -12,6 +12,7 @@ import pytest
 from can.interfaces.virtual import VirtualBus
 from service_frames import MS, InputFrames
 
+from vtms_ecu.canio.dbc import OUTPUT_MESSAGES
 from vtms_ecu.canio.faults import FaultFlag
 from vtms_ecu.service.clock import FakeClock
 from vtms_ecu.service.core import ServiceCore
@@ -95,11 +96,11 @@ def test_ticks_on_absolute_deadlines_and_outputs_every_cycle(rig) -> None:
     assert scheduled == list(range(0, 2 * S, 100 * MS))
     assert all(start == sched for sched, start in rig.ticks)  # the fake clock is never late
     published = rig.published()
-    for name in ("VirtualTemps", "VirtualTempStatus"):
+    for name in OUTPUT_MESSAGES:
         assert sum(1 for n, _ in published if n == name) == 20
     counters = rig.daemon.all_counters()
     assert counters["rx.used"] == 100 + 20 + 20  # 2 s of EngineData, VehicleData, CoolantData
-    assert counters["bus.sent"] == 40
+    assert counters["bus.sent"] == 20 * len(OUTPUT_MESSAGES)
     status = [v for n, v in published if n == "VirtualTempStatus"][-1]
     assert status["ServiceMode"] == 1  # Normal
     assert status["FaultFlags"] == 0

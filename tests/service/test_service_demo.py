@@ -6,7 +6,7 @@ import can
 import pytest
 from service_frames import MS
 
-from vtms_ecu.canio.dbc import INPUT_MESSAGES, e2e_data_id
+from vtms_ecu.canio.dbc import INPUT_MESSAGES, OUTPUT_MESSAGES, e2e_data_id
 from vtms_ecu.canio.e2e import E2EChecker, E2EStatus
 from vtms_ecu.cli.main import main
 from vtms_ecu.service.demo import run_demo
@@ -67,7 +67,7 @@ def test_demo_runs_the_daemon_on_the_virtual_bus(db, vehicle) -> None:
     assert summary.frames_in == 50 * 120 + 2 * 10 * 120 + 3  # the frames at 120 s come too
     assert summary.frames_rejected == 0
     assert summary.deadline_misses == 0
-    assert summary.frames_out == 2 * 1201  # ticks at 0, 0.1, ..., 120 s
+    assert summary.frames_out == len(OUTPUT_MESSAGES) * 1201  # ticks at 0, 0.1, ..., 120 s
     # Degraded for a moment at each hybrid engine stop (EngineRunning = 0 while the crankshaft
     # still spins down above the stopped-engine speed: the supervision takes it as running).
     assert summary.mode_share["normal"] > 0.9

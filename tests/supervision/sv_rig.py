@@ -16,7 +16,7 @@ import can
 from cantools.database import Database
 
 from vtms_ecu.canio.codec import make_encoder
-from vtms_ecu.canio.dbc import INPUT_MESSAGES
+from vtms_ecu.canio.dbc import INPUT_MESSAGES, OUTPUT_MESSAGES, SIGMA_SIGNALS
 from vtms_ecu.canio.faults import FaultFlag, Qualifier, ServiceMode
 from vtms_ecu.service.clock import FakeClock
 from vtms_ecu.service.core import ServiceCore
@@ -43,6 +43,8 @@ class Published:
     mode: ServiceMode
     faults: FaultFlag
     qualifiers: tuple[Qualifier, Qualifier, Qualifier]  # stagnant, valve bridge, coolant model
+    oil_qualifier: Qualifier = Qualifier.NOT_AVAILABLE
+    sigmas_K: tuple[float, ...] = ()  # stagnant, valve bridge, coolant model, oil; NaN: none
 
 
 @dataclass
@@ -65,10 +67,7 @@ class Rig:
         self._cycles = {
             name: int(self.db.get_message_by_name(name).cycle_time) * MS for name in INPUT_MESSAGES
         }
-        self._ids = {
-            self.db.get_message_by_name(n).frame_id: n
-            for n in ("VirtualTemps", "VirtualTempStatus")
-        }
+        self._ids = {self.db.get_message_by_name(n).frame_id: n for n in OUTPUT_MESSAGES}
         self._pending: dict[str, dict[str, float]] = {}
 
     def close(self) -> None:
@@ -110,8 +109,9 @@ class Rig:
                 self._pending[name] = self.db.decode_message(
                     msg.arbitration_id, msg.data, decode_choices=False
                 )
-        if len(self._pending) == 2:
+        if len(self._pending) == len(OUTPUT_MESSAGES):
             temps, status = self._pending["VirtualTemps"], self._pending["VirtualTempStatus"]
+            sigma = self._pending["VirtualTempSigma"]
             self.published.append(
                 Published(
                     t_ns,
@@ -122,6 +122,11 @@ class Rig:
                         Qualifier(int(status["StagnantCoolantTempQual"])),
                         Qualifier(int(status["ValveBridgeTempQual"])),
                         Qualifier(int(status["CoolantTempEngineOutModelQual"])),
+                    ),
+                    Qualifier(int(status["OilTempModelQual"])),
+                    tuple(
+                        math.nan if float(sigma[name]) > 819.0 else float(sigma[name])
+                        for name in SIGMA_SIGNALS.values()
                     ),
                 )
             )

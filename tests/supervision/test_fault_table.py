@@ -9,13 +9,13 @@ time to recover after the fault clears; every published frame stays finite and i
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
 from cantools.database import Database
-from sv_rig import NOMINAL, Rig, sane
+from sv_rig import NOMINAL, Published, Rig, sane
 
 from vtms_ecu.canio.dbc import load_database
 from vtms_ecu.canio.faults import FaultFlag, Qualifier, ServiceMode
@@ -76,7 +76,7 @@ class Row:
     detect_s: float  # stated detection time (from the injection; one tick included)
     mode: ServiceMode
     qualifiers: tuple[Qualifier, Qualifier, Qualifier]
-    recover_s: float  # stated time from the fault clearing to NORMAL with qualifiers 0
+    recover_s: float  # stated time from the fault clearing to NORMAL, qualifiers as the sigma
     hold_s: float = 4.0  # how long the fault is kept injected
 
 
@@ -279,10 +279,16 @@ def check_row(rig: Rig, row: Row) -> None:
         assert min(p.temps_degC["ValveBridgeTemp"] for p in late) >= valve_before - 0.5
     row.clear(rig)
     after = rig.run(row.recover_s + 3.0)
+    # Recovered: NORMAL, and each output Valid where its sigma is within its limit (the
+    # engine-out coolant, held by the sensor, always is), Degraded where it is not.
+    limits = rig.core.vehicle.uncertainty.limits_K
     recovered = [
         p
         for p in after
-        if p.faults == F(0) and p.mode is ServiceMode.NORMAL and p.qualifiers == (Q0, Q0, Q0)
+        if p.faults == F(0)
+        and p.mode is ServiceMode.NORMAL
+        and p.qualifiers == allowed_by_sigma(p, limits)
+        and p.qualifiers[2] is Q0
     ]
     assert recovered, (after[-1].faults, after[-1].mode)
     recovered_s = (recovered[0].t_ns - during[-1].t_ns) / 1e9
@@ -291,6 +297,11 @@ def check_row(rig: Rig, row: Row) -> None:
     # Hysteresis: once recovered it stays recovered.
     assert all(p.mode is ServiceMode.NORMAL for p in after[first:])
     assert all(sane(p) for p in [*before, *during, *after])
+
+
+def allowed_by_sigma(p: Published, limits: Mapping[str, float]) -> tuple[Qualifier, ...]:
+    names = ("stagnant_coolant", "valve_bridge", "coolant_engine_out_model")
+    return tuple(Q0 if s <= limits[n] else Q1 for s, n in zip(p.sigmas_K, names, strict=False))
 
 
 @pytest.mark.parametrize("name", list(ROWS))

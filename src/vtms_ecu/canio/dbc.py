@@ -3,8 +3,9 @@
 The contract is the set of message and signal names other code relies on, the E2E header layout
 (CRC in byte 0, counter in the low nibble of byte 1, classic 8-byte frames with standard IDs),
 the message attributes ``GenMsgCycleTime`` and ``E2EDataID`` (distinct per message), a physical
-range on every signal that the raw field can represent, and value tables that agree with
-:mod:`vtms_ecu.canio.faults`. Frame IDs are not part of the contract: they are read from the DBC.
+range on every signal that the raw field can represent, value tables that agree with
+:mod:`vtms_ecu.canio.faults`, and a ``NotAvailable`` raw value above the range of every sigma
+in ``VirtualTempSigma``. Frame IDs are not part of the contract: they are read from the DBC.
 
 Input messages may carry additional signals (they are decoded and passed on); output messages
 may not, since the service could not fill them.
@@ -32,7 +33,9 @@ __all__ = [
     "COOLANT_PUMP_MECHANICAL_CHOICE",
     "FRAME_LENGTH",
     "INPUT_MESSAGES",
+    "NOT_AVAILABLE_CHOICE",
     "OUTPUT_MESSAGES",
+    "SIGMA_SIGNALS",
     "contract_problems",
     "counter_signal_name",
     "crc_signal_name",
@@ -40,10 +43,20 @@ __all__ = [
     "default_dbc_path",
     "e2e_data_id",
     "load_database",
+    "not_available_value",
 ]
 
 INPUT_MESSAGES: tuple[str, ...] = ("EngineData", "VehicleData", "CoolantData")
-OUTPUT_MESSAGES: tuple[str, ...] = ("VirtualTemps", "VirtualTempStatus")
+OUTPUT_MESSAGES: tuple[str, ...] = ("VirtualTemps", "VirtualTempStatus", "VirtualTempSigma")
+#: The 1-sigma signal of each virtual temperature (VirtualTemps signal -> VirtualTempSigma's).
+SIGMA_SIGNALS: dict[str, str] = {
+    "StagnantCoolantTemp": "StagnantCoolantTempSigma",
+    "ValveBridgeTemp": "ValveBridgeTempSigma",
+    "CoolantTempEngineOutModel": "CoolantTempEngineOutModelSigma",
+    "OilTempModel": "OilTempModelSigma",
+}
+#: Name of the raw value meaning "no value" (e.g. no sigma while the model does not run).
+NOT_AVAILABLE_CHOICE = "NotAvailable"
 
 #: The payload signals of each contract message (the E2E header signals come on top).
 CONTRACT_SIGNALS: dict[str, tuple[str, ...]] = {
@@ -60,10 +73,12 @@ CONTRACT_SIGNALS: dict[str, tuple[str, ...]] = {
         "StagnantCoolantTempQual",
         "ValveBridgeTempQual",
         "CoolantTempEngineOutModelQual",
+        "OilTempModelQual",
         "ServiceMode",
         "FaultFlags",
         "LoopLag",
     ),
+    "VirtualTempSigma": tuple(SIGMA_SIGNALS.values()),
 }
 
 ATTR_CYCLE_TIME = "GenMsgCycleTime"
@@ -81,6 +96,7 @@ _ENUM_TABLES: dict[tuple[str, str], type[Enum]] = {
     ("VirtualTempStatus", "StagnantCoolantTempQual"): Qualifier,
     ("VirtualTempStatus", "ValveBridgeTempQual"): Qualifier,
     ("VirtualTempStatus", "CoolantTempEngineOutModelQual"): Qualifier,
+    ("VirtualTempStatus", "OilTempModelQual"): Qualifier,
     ("VirtualTempStatus", "ServiceMode"): ServiceMode,
 }
 _PROBLEM_TEXT_MAX = 300
@@ -110,6 +126,14 @@ def e2e_data_id(message: Message) -> int:
     if ATTR_E2E_DATA_ID not in attributes:
         raise DbcError(f"message {message.name} has no {ATTR_E2E_DATA_ID} attribute")
     return int(attributes[ATTR_E2E_DATA_ID].value)
+
+
+def not_available_value(signal: Signal) -> float | None:
+    """The physical value of ``signal``'s ``NotAvailable`` raw value, None if it has none."""
+    for raw, text in (signal.choices or {}).items():
+        if str(text) == NOT_AVAILABLE_CHOICE:
+            return float(int(raw) * signal.scale + signal.offset)
+    return None
 
 
 def load_database(path: str | Path | None = None) -> Database:
@@ -206,6 +230,10 @@ def _message_problems(message: Message, payload: Iterable[str], allow_extra: boo
         problems += _fault_flag_problems(name, signals["FaultFlags"])
     if name == "CoolantData" and "CoolantPumpDuty" in signals:
         problems += _pump_problems(name, signals["CoolantPumpDuty"])
+    if name == "VirtualTempSigma":
+        for signal_name in SIGMA_SIGNALS.values():
+            if signal_name in signals:
+                problems += _not_available_problems(name, signals[signal_name])
     return problems
 
 
@@ -265,3 +293,17 @@ def _pump_problems(message_name: str, signal: Signal) -> list[str]:
         f"{message_name}.{signal.name} needs the value {COOLANT_PUMP_MECHANICAL_CHOICE} "
         f"at {COOLANT_PUMP_MECHANICAL} {signal.unit or ''}".rstrip()
     ]
+
+
+def _not_available_problems(message_name: str, signal: Signal) -> list[str]:
+    value = not_available_value(signal)
+    maximum = signal.maximum if signal.maximum is not None else 0.0
+    if value is None or not value > maximum or signal.minimum != 0 or signal.unit != "K":
+        return [
+            f"{message_name}.{signal.name} must be in K from 0 with a value "
+            f"{NOT_AVAILABLE_CHOICE} above its maximum"
+        ]
+    raw_lo, raw_hi = _raw_bounds(signal)
+    if not raw_lo <= round((value - signal.offset) / signal.scale) <= raw_hi:
+        return [f"{message_name}.{signal.name}: {NOT_AVAILABLE_CHOICE} does not fit its field"]
+    return []

@@ -19,9 +19,10 @@ the time of a replay are bounded by the frames in the logs (at most ``max_gap_s 
 per frame), never by the span of their times. Each one is listed in
 ``ReplayResult.discontinuities`` with its position.
 
-Result columns: ``time_s`` (from the first tick), every signal of VirtualTemps and
-VirtualTempStatus by DBC name as published (decoded from the output frames), then the latest
-used value of each input signal by DBC name (NaN before the first), in DBC units.
+Result columns: ``time_s`` (from the first tick), every signal of VirtualTemps,
+VirtualTempStatus and VirtualTempSigma by DBC name as published (decoded from the output
+frames; a sigma's ``NotAvailable`` is NaN), then the latest used value of each input signal by
+DBC name (NaN before the first), in DBC units.
 """
 
 from __future__ import annotations
@@ -35,7 +36,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from vtms_ecu.canio.dbc import CONTRACT_SIGNALS, INPUT_MESSAGES, OUTPUT_MESSAGES
+from vtms_ecu.canio.dbc import (
+    CONTRACT_SIGNALS,
+    INPUT_MESSAGES,
+    OUTPUT_MESSAGES,
+    SIGMA_SIGNALS,
+    not_available_value,
+)
 from vtms_ecu.canio.faults import FaultFlag
 from vtms_ecu.errors import DataError
 from vtms_ecu.recordings.frames import Frame
@@ -266,10 +273,15 @@ def replay_frames(
         "StagnantCoolantTempQual",
         "ValveBridgeTempQual",
         "CoolantTempEngineOutModelQual",
+        "OilTempModelQual",
         "ServiceMode",
         "FaultFlags",
     ):
         table[name] = table[name].astype(np.int64)
+    sigma_message = db.get_message_by_name("VirtualTempSigma")
+    for name in SIGMA_SIGNALS.values():
+        na = not_available_value(sigma_message.get_signal_by_name(name))
+        table.loc[np.isclose(table[name], na), name] = np.nan
     return ReplayResult(
         table=table,
         counters=core.counters(),

@@ -8,12 +8,17 @@ due at that time. The same frames and times give the same outputs, bit for bit.
 Per frame: E2E check and decode, SI conversion, then the supervisor's verdict
 (:mod:`vtms_ecu.service.inputs`). Per tick: the supervisor's verdict (faults, mode, qualifiers,
 model inputs with substitutes), one model step over the time since the previous tick, and the
-outputs ``VirtualTemps``/``VirtualTempStatus`` when their DBC cycle time is due
-(:mod:`vtms_ecu.service.outputs`).
+outputs ``VirtualTemps``/``VirtualTempStatus``/``VirtualTempSigma`` when their DBC cycle time
+is due (:mod:`vtms_ecu.service.outputs`). Each step's sigma of every output (the observer's
+covariance with the vehicle file's parameter uncertainty, plus its structure error) goes to
+the supervision, which degrades an output whose sigma is above its limit.
 
 Before the supervision leaves INIT the model does not run: the frames carry the cold-start
-temperature estimate with qualifier NotAvailable. A model state that is not finite or leaves
-its bounds is re-initialised (and reported to the supervisor: ModelStateInvalid, fallback).
+temperature estimate with qualifier NotAvailable and no sigma. A model started without a
+trusted state on an engine that may have run gets the uncertainty of not knowing how far its
+metal leads the coolant (:meth:`ServiceCore.start_std_K`). A model state that is not finite or
+leaves its bounds is re-initialised (and reported to the supervisor: ModelStateInvalid,
+fallback).
 """
 
 from __future__ import annotations
@@ -33,10 +38,13 @@ from vtms_ecu.canio.units import K_to_degc
 from vtms_ecu.config import ServiceConfig
 from vtms_ecu.errors import ConfigError
 from vtms_ecu.model.cooldown import CoolDown
+from vtms_ecu.model.linalg import FloatArray
 from vtms_ecu.model.network import Inputs, Model, State
 from vtms_ecu.model.observer import Observer, hot_state, reinitialise
+from vtms_ecu.model.output_sigma import OutputSigma
 from vtms_ecu.model.params import ENGINE_OUTLET, N_NODES
 from vtms_ecu.supervision.model_monitor import ModelCheck
+from vtms_ecu.supervision.sigma import NOT_AVAILABLE, OutputSigmas, SigmaRule
 from vtms_ecu.supervision.supervisor import (
     Qualifiers,
     SupervisionParams,
@@ -67,6 +75,8 @@ GAP_LIMIT_S = 10.0
 
 #: Bounds of every node of a sane model state [K]: far beyond any engine, short of nonsense.
 STATE_BOUNDS_K = (150.0, 2000.0)
+#: A start whose coolant is this close to the ambient is a soaked engine: no node leads it.
+SOAKED_WITHIN_K = 5.0
 _INVALID = ModelCheck(math.nan, False, False, math.nan, math.nan)
 
 
@@ -102,9 +112,12 @@ class ServiceCore:
         self.period_ns = round(dt * _NS)
         self.dt_s = self.period_ns / _NS
         self._model = Model(vehicle.thermal)
-        self._observer = Observer(self._model)  # state correction from the coolant sensor
+        # State correction from the coolant sensor; its covariance carries the parameters' part.
+        self._observer = Observer(self._model, uncertainty=vehicle.uncertainty)
+        self._output_sigma = OutputSigma(vehicle.uncertainty)
         self._cycle_ns = {name: cycle_time_ns(db, name) for name in INPUT_MESSAGES}
         self._supervision_params = supervision or supervision_params_for(vehicle)
+        self._sigma_rule = SigmaRule.from_limits(vehicle.uncertainty.limits_K)
         self._supervisor = self._new_supervisor()
         self._cooldown: CoolDown | None = None
         self._outputs = OutputFrames(db, self.period_ns)
@@ -135,6 +148,8 @@ class ServiceCore:
         self._innovation_K = math.nan  # the observer's latest measured - predicted
         self._verdict: TickVerdict | None = None
         self._temps_K: dict[str, float] = {}
+        self._model_sigma_K: list[float] | None = None  # OutputSigmas order; None: no model
+        self._sigmas_K = NOT_AVAILABLE
         self._start_hook: StartHook | None = None
 
     @classmethod
@@ -194,10 +209,12 @@ class ServiceCore:
             verdict = self._start_hook.adjust(verdict)
         self._verdict = verdict
         self._temps_K = self._outputs.published_temps(self._state, verdict)
+        self._sigmas_K = self._outputs.published_sigmas(self._model_sigma_K, verdict)
         frames = self._outputs.due(
             t_ns,
             verdict,
             self._temps_K,
+            self._sigmas_K,
             self._external_faults,
             self._lag_ns,
             self._count,
@@ -228,8 +245,13 @@ class ServiceCore:
         restored, self._restored = self._restored, None
         if restored is None and self._start_hook is not None:
             restored = self._start_hook.initial_state(verdict, t_ns)
-        self._state = restored if restored is not None else State.uniform(verdict.initial_temp_K)
-        self._observer.reset()
+        if restored is not None:
+            self._state = restored
+            self._observer.reset()
+        else:
+            self._state = State.uniform(verdict.initial_temp_K)
+            self._observer.reset(std_K=self.start_std_K(verdict))
+        self._update_sigma(self._state)
         _log.info(
             "model_started restored=%s initial_degC=%.1f",
             restored is not None,
@@ -261,6 +283,7 @@ class ServiceCore:
         ):
             self._reinit(verdict, t_ns, "state not finite or out of bounds")
             return self._supervisor.on_model(t_ns, _INVALID)
+        sigma = self._update_sigma(state)
         final = self._supervisor.on_model(
             t_ns,
             ModelCheck.from_step(
@@ -271,6 +294,7 @@ class ServiceCore:
                 info.rejected_J,
                 info.stored_J,
                 float(temps[ENGINE_OUTLET]),
+                OutputSigmas(*sigma),
             ),
         )
         if final.reinit_K is not None:
@@ -280,9 +304,12 @@ class ServiceCore:
             )
             if final.reinit_from_scratch:
                 state = self._hot_state(final.reinit_K, inputs)
+                self._observer.reset(std_K=self._lead_std_K(state))
             else:
+                # Shifted onto the sensor: the metal's lead is as uncertain as it was.
                 state = reinitialise(state, final.reinit_K)
-            self._observer.reset(keep_heat_bias=not final.reinit_from_scratch)
+                self._observer.reset(keep_heat_bias=True, std_K=self._node_std_K())
+            self._update_sigma(state)
         if self._start_hook is not None:
             self._start_hook.after_step(self._state, state, inputs, dt_s)  # type: ignore[arg-type]
         self._state = state
@@ -292,7 +319,8 @@ class ServiceCore:
         self._count["model.reinit"] += 1
         self._supervisor.report_model_invalid(t_ns)
         self._state = self._hot_state(verdict.initial_temp_K, Inputs(**verdict.inputs))  # type: ignore[arg-type]
-        self._observer.reset()
+        self._observer.reset(std_K=self._lead_std_K(self._state))
+        self._update_sigma(self._state)
         self._limiter.log(logging.ERROR, "model_reinit", t_ns, "model_reinit", reason=reason)
 
     # ------------------------------------------------------------------ discontinuities
@@ -335,6 +363,7 @@ class ServiceCore:
         self._last_tick_ns = None
         self._verdict = None
         self._observer.reset()
+        self._model_sigma_K = None  # no model until the restart: no sigma
         _log.info(
             "discontinuity gap_s=%s action=%s", "unknown" if gap_s is None else f"{gap_s:g}", kind
         )
@@ -345,7 +374,42 @@ class ServiceCore:
             cycle_times_ns=self._cycle_ns,
             limits=si_limits(self.db),
             params=self._supervision_params,
+            sigma_rule=self._sigma_rule,
         )
+
+    def _update_sigma(self, state: State) -> list[float]:
+        self._model_sigma_K = sigma = self._output_sigma.sigmas_K(self._observer, state.temps_K)
+        return sigma
+
+    def _node_std_K(self) -> FloatArray:
+        return np.sqrt(self._observer.variance(list(range(N_NODES))))
+
+    @staticmethod
+    def _lead_std_K(state: State) -> FloatArray:
+        """A state that errs hot by each node's lead over the engine-out coolant, the truth
+        anywhere below: the RMS error of the lead, lead / sqrt(3)."""
+        temps = state.temps_K
+        lead: FloatArray = np.maximum(temps - float(temps[ENGINE_OUTLET]), 0.0) / math.sqrt(3.0)
+        return lead
+
+    def start_std_K(self, verdict: TickVerdict) -> FloatArray | None:
+        """Initial std of each node of a uniform start at ``verdict.initial_temp_K``.
+
+        A soaked engine (its coolant within SOAKED_WITHIN_K of a measured ambient): None, the
+        observer's default. Otherwise the engine may have run until now: each node may lead
+        the coolant by anything up to its lead at the fallback operating point (full load),
+        RMS lead / sqrt(3) from the uniform start.
+        """
+        ambient = verdict.inputs.get("temp_ambient_K")
+        measured_ambient = "temp_ambient_K" not in verdict.substituted
+        if (
+            measured_ambient
+            and isinstance(ambient, float)
+            and abs(verdict.initial_temp_K - ambient) <= SOAKED_WITHIN_K
+        ):
+            return None
+        hot = self._hot_state(verdict.initial_temp_K, Inputs(**verdict.inputs))  # type: ignore[arg-type]
+        return self._lead_std_K(hot)
 
     def _hot_state(self, temp_K: float, inputs: Inputs) -> State:
         """A state from scratch that errs hot: the metal as hot above ``temp_K`` as at the
@@ -413,6 +477,7 @@ class ServiceCore:
         else:
             self._state = state
             self._observer.reset()
+            self._update_sigma(state)
 
     # ------------------------------------------------------------------ readers
     @property
@@ -439,6 +504,7 @@ class ServiceCore:
             faults=faults,
             qualifiers=v.qualifiers if v is not None else Qualifiers.all(Qualifier.NOT_AVAILABLE),
             temps_K=MappingProxyType(dict(self._temps_K)),
+            sigmas_K=self._sigmas_K,
             loop_lag_ns=self._lag_ns,
             model_running=self._state is not None,
             inputs=MappingProxyType(dict(v.inputs)) if v is not None else MappingProxyType({}),

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import can
 
+from vtms_ecu.canio.dbc import OUTPUT_MESSAGES
 from vtms_ecu.config import ServiceConfig
 from vtms_ecu.errors import ConfigError
 
@@ -412,7 +413,7 @@ class Daemon:
             faults=f"0x{int(status.faults):04x}",
             rx_used=c["rx.used"],
             rx_rejected=c["rx.rejected"],
-            tx=c["tx.VirtualTemps"] + c["tx.VirtualTempStatus"],
+            tx=sum(c[f"tx.{name}"] for name in OUTPUT_MESSAGES),
             deadline_missed=self.counters["loop.deadline_missed"],
             lag_max_ms=self.counters["loop.lag_max_ns"] / 1e6,
         )

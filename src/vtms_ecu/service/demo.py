@@ -194,7 +194,7 @@ def run_demo(
                         if "_" not in k
                     },
                     frames_rx=counters["rx.used"],
-                    frames_tx=counters["tx.VirtualTemps"] + counters["tx.VirtualTempStatus"],
+                    frames_tx=sum(counters[f"tx.{name}"] for name in OUTPUT_MESSAGES),
                 )
             )
 

@@ -136,6 +136,7 @@ class CorePersistence:
             max(q.stagnant_coolant, floor),
             max(q.valve_bridge, floor),
             max(q.coolant_engine_out_model, floor),
+            max(q.oil, floor),
         )
         return dataclasses.replace(
             verdict, mode=mode, qualifiers=qualifiers, faults=verdict.faults | gate.fault

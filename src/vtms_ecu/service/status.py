@@ -14,6 +14,7 @@ from typing import Protocol
 
 from vtms_ecu.canio.faults import FaultFlag, ServiceMode
 from vtms_ecu.model.network import Inputs, State
+from vtms_ecu.supervision.sigma import NOT_AVAILABLE, OutputSigmas
 from vtms_ecu.supervision.supervisor import Qualifiers, TickVerdict
 
 __all__ = ["CoreSnapshot", "CoreStatus", "StartHook"]
@@ -50,7 +51,8 @@ class CoreStatus:
 
     ``temps_K`` are the published virtual temperatures by SI name
     (:data:`~vtms_ecu.service.outputs.OUTPUT_NODES`), as published (the cold-start estimate
-    during INIT). ``counters`` is a copy.
+    during INIT). ``sigmas_K`` is the published 1-sigma of each (fields named like
+    ``qualifiers``'; NaN: not available, as ``VirtualTempSigma`` says). ``counters`` is a copy.
     """
 
     t_ns: int | None
@@ -65,3 +67,4 @@ class CoreStatus:
     counters: Mapping[str, int]
     #: Age of the last used frame of each input message at the latest tick [ns]; None: never.
     input_age_ns: Mapping[str, int | None] = field(default_factory=dict)
+    sigmas_K: OutputSigmas = NOT_AVAILABLE

@@ -18,11 +18,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from vtms_ecu.supervision.checks import Debounce, Hold
+
+if TYPE_CHECKING:  # supervision.sigma imports the verdicts, which import this module's users
+    from vtms_ecu.supervision.sigma import OutputSigmas
 
 __all__ = ["ModelCheck", "ModelMonitor", "ModelMonitorParams", "ModelStatus"]
 
@@ -37,7 +40,8 @@ class ModelCheck:
     sensor (the prediction the rationality monitor compares with the measurement);
     ``temp_engine_out_corrected_K`` the value after it (None: not corrected). Their
     difference step by step is how far the model *wanted* to move, which the frozen-sensor check
-    needs even while the observer holds the model on a stuck sensor.
+    needs even while the observer holds the model on a stuck sensor. ``sigma_K`` is the
+    1-sigma of each published output after the step (:mod:`~vtms_ecu.supervision.sigma`).
     """
 
     temp_engine_out_model_K: float
@@ -48,6 +52,7 @@ class ModelCheck:
     energy_residual_J: float = 0.0
     energy_scale_J: float = 0.0
     temp_engine_out_corrected_K: float | None = None
+    sigma_K: OutputSigmas | None = None
 
     @classmethod
     def from_step(
@@ -59,6 +64,7 @@ class ModelCheck:
         rejected_J: float = 0.0,
         stored_J: float = 0.0,
         temp_engine_out_corrected_K: float | None = None,
+        sigma_K: OutputSigmas | None = None,
     ) -> ModelCheck:
         """Build from the state's node temperatures and the step's energy figures."""
         temps = np.asarray(temps_K, dtype=np.float64)
@@ -74,6 +80,7 @@ class ModelCheck:
             energy_residual_J=residual if math.isfinite(residual) else math.inf,
             energy_scale_J=scale if math.isfinite(scale) else 0.0,
             temp_engine_out_corrected_K=temp_engine_out_corrected_K,
+            sigma_K=sigma_K,
         )
 
 

@@ -38,6 +38,9 @@ Rules (the fallback table in the README lists them with their detection times):
   target of the last ``recovery_s`` (hysteresis). Qualifiers follow the mode (INIT 3, NORMAL 0,
   DEGRADED 1, FALLBACK 2); while the sensor is not plausible ``CoolantTempEngineOutModel`` is
   its substitute (qualifier 2).
+* **uncertainty** (:mod:`~vtms_ecu.supervision.sigma`, with a ``sigma_rule``): an output whose
+  latest sigma (:attr:`ModelCheck.sigma_K`) is above its limit, or that has none yet, is at
+  least Degraded.
 """
 
 from __future__ import annotations
@@ -63,6 +66,7 @@ from vtms_ecu.supervision.inputs import (
     is_number,
 )
 from vtms_ecu.supervision.model_monitor import ModelCheck, ModelMonitor
+from vtms_ecu.supervision.sigma import OutputSigmas, SigmaRule
 from vtms_ecu.supervision.verdicts import (
     QUALIFIER_OF_MODE,
     FrameVerdict,
@@ -131,12 +135,14 @@ class Supervisor:
 
     ``cycle_times_ns`` gives each input message's cycle time, ``limits`` each SI input's
     (min, max) range from the DBC; the params' physical limits narrow them. Signals without
-    limits (``engine_running``) are not range-checked.
+    limits (``engine_running``) are not range-checked. ``sigma_rule`` None: the qualifiers
+    follow the mode and the faults alone (no model reports a sigma).
     """
 
     cycle_times_ns: Mapping[str, int]
     limits: Mapping[str, tuple[float, float]]
     params: SupervisionParams
+    sigma_rule: SigmaRule | None = None
     statistics: FaultStatistics = field(init=False, default_factory=FaultStatistics)
     _messages: dict[str, _Message] = field(init=False)
     _signals: dict[str, _Signal] = field(init=False)
@@ -155,6 +161,7 @@ class Supervisor:
     _prev_out_K: float | None = field(init=False, default=None)
     _model_path_K: float = field(init=False, default=0.0)
     _last: TickVerdict | None = field(init=False, default=None)
+    _sigma: OutputSigmas | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
         p = self.params
@@ -342,6 +349,7 @@ class Supervisor:
         if raw is not None:
             self._frozen.update(t_ns, raw, self._model_path_K, flowing)
         measured = tick.measurement_K
+        self._sigma = check.sigma_K
         status = self._monitor.update(t_ns, check, measured)
         self._divergence = status.divergence_active
         faults = tick.faults
@@ -403,7 +411,10 @@ class Supervisor:
         ):
             coolant_q = Qualifier.SUBSTITUTE
         margin = self.params.fallback_valve_bridge_margin_K if mode is ServiceMode.FALLBACK else 0.0
-        return mode, Qualifiers(base, base, max(base, coolant_q)), margin
+        coolant_q = max(base, coolant_q)
+        if self.sigma_rule is None:
+            return mode, Qualifiers(base, base, coolant_q, base), margin
+        return mode, self.sigma_rule.qualifiers((base, base, coolant_q, base), self._sigma), margin
 
     def _usable(self, name: str, t_ns: int, faults: int, blocking: int) -> bool:
         s = self._signals[name]

@@ -26,10 +26,11 @@ class Qualifiers:
     stagnant_coolant: Qualifier
     valve_bridge: Qualifier
     coolant_engine_out_model: Qualifier
+    oil: Qualifier
 
     @classmethod
     def all(cls, q: Qualifier) -> Qualifiers:
-        return cls(q, q, q)
+        return cls(q, q, q, q)
 
 
 @dataclass(frozen=True, slots=True)
