@@ -56,6 +56,21 @@ def test_results_have_a_row_per_publish_tick(drive_log, db, vehicle):
     assert result.counters["rx.used"] == 1501 + 301 + 301
 
 
+def test_results_carry_each_sigma_and_every_qualifier_by_dbc_name(drive_log, db, vehicle):
+    t = replay([drive_log], ServiceCore(db, vehicle)).table
+    for temp, sigma in SIGMA_SIGNALS.items():
+        values = t[sigma].to_numpy()
+        assert np.isnan(values[0]), sigma  # the first tick: INIT, no model, NotAvailable
+        running = t["ServiceMode"].to_numpy() != 0
+        assert np.all(np.isfinite(values[running])) and np.all(values[running] > 0), sigma
+        assert t[f"{temp}Qual"].dtype == np.int64
+    # Valid only within its limit, as the vehicle file says.
+    limits = vehicle.uncertainty.limits_K
+    for temp, name in (("ValveBridgeTemp", "valve_bridge"), ("OilTempModel", "oil")):
+        valid = t[f"{temp}Qual"] == 0
+        assert (t.loc[valid, f"{temp}Sigma"] <= limits[name]).all()
+
+
 def test_same_log_twice_is_bit_identical_and_formats_agree(
     drive_log, traffic, db, vehicle, tmp_path
 ):

@@ -11,6 +11,7 @@ from vtms_ecu.canio.dbc import load_database
 from vtms_ecu.canio.si import si_inputs
 from vtms_ecu.supervision.inputs import INPUT_SIGNALS, SupervisionParams
 from vtms_ecu.supervision.model_monitor import ModelCheck
+from vtms_ecu.supervision.sigma import OutputSigmas, SigmaRule
 from vtms_ecu.supervision.supervisor import Supervisor, TickVerdict
 
 REPO = Path(__file__).resolve().parents[2]
@@ -52,10 +53,10 @@ def dbc_setup() -> tuple[dict[str, int], dict[str, tuple[float, float]]]:
     return cycles, limits
 
 
-def make_supervisor(**overrides: object) -> Supervisor:
+def make_supervisor(sigma_rule: SigmaRule | None = None, **overrides: object) -> Supervisor:
     cycles, limits = dbc_setup()
     params = SupervisionParams(FALLBACK_SPEED, FALLBACK_BMEP, **overrides)  # type: ignore[arg-type]
-    return Supervisor(cycles, limits, params)
+    return Supervisor(cycles, limits, params, sigma_rule=sigma_rule)
 
 
 @dataclass
@@ -64,7 +65,7 @@ class Harness:
 
     ``values`` can be changed between runs; messages in ``mute`` are not sent, those in
     ``corrupt`` are sent as E2E-rejected frames. ``model_K`` (a number or a function of the
-    verdict) is reported as the model's engine-out coolant after each tick.
+    verdict) is reported as the model's engine-out coolant after each tick, with ``sigma_K``.
     """
 
     sup: Supervisor
@@ -76,6 +77,7 @@ class Harness:
     corrupt: set[str] = field(default_factory=set)
     model_K: float | Callable[[TickVerdict], float] | None = None
     flowing: bool = True
+    sigma_K: OutputSigmas | None = None
     history: list[TickVerdict] = field(default_factory=list)
 
     def run(self, seconds: float) -> list[TickVerdict]:
@@ -92,7 +94,9 @@ class Harness:
                 verdict = self.sup.on_tick(self.t_ns)
                 if self.model_K is not None:
                     model = self.model_K(verdict) if callable(self.model_K) else self.model_K
-                    check = ModelCheck(model, self.flowing, True, 290.0, 400.0)
+                    check = ModelCheck(
+                        model, self.flowing, True, 290.0, 400.0, sigma_K=self.sigma_K
+                    )
                     verdict = self.sup.on_model(self.t_ns, check)
                 out.append(verdict)
         self.history += out

@@ -98,7 +98,9 @@ class ErrorCovariance:
     def variance(self, index: list[int]) -> FloatArray:
         """The total variance P_ii + |W_i|^2 of the states ``index``."""
         w = self.w[index]
-        total: FloatArray = self.p.diagonal()[index] + np.einsum("ij,ij->i", w, w)
+        w *= w
+        total: FloatArray = w.sum(axis=1)
+        total += self.p.diagonal()[index]
         return total
 
     def noise_variance(self, index: list[int]) -> FloatArray:

@@ -38,7 +38,14 @@ from vtms_ecu.model.adjust import BY_NAME, apply
 from vtms_ecu.model.covariance import ErrorCovariance, prior_factor
 from vtms_ecu.model.linalg import FloatArray
 from vtms_ecu.model.network import Inputs, Model, State, StepInfo
-from vtms_ecu.model.params import ENGINE_OUTLET, N_NODES, NODE_INDEX, RADIATOR, SOLIDS
+from vtms_ecu.model.params import (
+    BLOCK_JACKET,
+    ENGINE_OUTLET,
+    N_NODES,
+    NODE_INDEX,
+    RADIATOR,
+    SOLIDS,
+)
 from vtms_ecu.model.uncertainty import Uncertainty
 
 __all__ = ["Observer", "ObserverParams", "ObserverStep", "hot_state", "reinitialise"]
@@ -126,6 +133,18 @@ class Observer:
                 values = {prior.name: BY_NAME[prior.name].start + delta}
                 fd.append((j, Model(apply(model.params, values)), delta))
             self._fd_models = tuple(fd)
+        # Unmodelled heat into the coolant (a fraction of the wall heat entering the block
+        # jacket: EGR cooler, heater, gearbox warmer): one more independent column of W.
+        self._coolant_heat = 0.0
+        if uncertainty is not None and uncertainty.coolant_heat.std > 0.0:
+            self._coolant_heat = uncertainty.coolant_heat.std / self._capacity[BLOCK_JACKET]
+            m, r0 = factor.shape
+            extended = np.zeros((m + 1, r0 + 1))
+            extended[:m, :r0] = factor
+            extended[m, r0] = 1.0
+            factor = extended
+            if self._heat_row is not None:
+                self._heat_row = np.append(self._heat_row, 0.0)
         self._factor = factor
         r = factor.shape[1]
         self._cov = ErrorCovariance(q_full, r, p.max_std_K, N_NODES)
@@ -207,6 +226,8 @@ class Observer:
                 gl += self._gl_fd
             else:
                 gl[:] = self._gl_fd
+            if self._coolant_heat:
+                gl[BLOCK_JACKET, -1] = self._coolant_heat * dt_s * info.wall_heat_W
         cov = self._cov
         cov.predict(f, dt_s, gl)
         m = p.measured_node

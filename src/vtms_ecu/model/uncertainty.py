@@ -17,15 +17,20 @@ posterior), and per published virtual temperature the sigma above which it is on
     valve_bridge = 10.0
 
     [uncertainty.structure.valve_bridge]   # optional, per output: what no parameter explains
-    std_K = 3.0            # a constant part [K]
-    lead_fraction = 0.15   # a part proportional to the output's lead over the engine-out coolant
+    std_K = 1.0            # a constant part [K]
+    lead_fraction = 0.25   # a part proportional to a lead over the engine-out coolant ...
+    lead_of = "valve_bridge"   # ... of this output's node (default: the output's own)
+    lag_s = 10.0           # a part lag_s * |dT/dt| (the output's rate, 10 s mean): dynamics
     source = "independent plant, tuning routes: ..."
 
 The structure term is the model-structure error left when every parameter is right (a heat
-path the network lumps, a gas-side law it does not have); it adds in quadrature to the
-observer's and the parameters' variance (docs/sigma.md). A file without the section (or
-without a parameter or an output) gets the defaults below, each with its source; the section
-is validated like every other, and an unknown key names itself.
+path the network lumps, a gas-side law it does not have, a sensor lag it does not model):
+
+    sigma_struct^2 = std_K^2 + (lead_fraction * |T_lead_of - T_engine_out|)^2 + (lag_s * |dT/dt|)^2
+
+it adds to the observer's and the parameters' variance (docs/sigma.md). A file without the
+section (or without a parameter or an output) gets the defaults below, each with its source;
+the section is validated like every other, and an unknown key names itself.
 """
 
 from __future__ import annotations
@@ -91,32 +96,48 @@ DEFAULT_LIMITS_K: Mapping[str, float] = {
 
 @dataclass(frozen=True)
 class StructureError:
-    """The model-structure error of one output: 1-sigma = hypot(std_K, lead_fraction * lead).
+    """The model-structure error of one output (see the module docstring for the formula).
 
-    ``lead`` is the output's temperature minus the engine-out coolant's (absolute) [K].
+    ``lead_of`` names the output whose node's lead over the engine-out coolant the
+    ``lead_fraction`` applies to (the heat through the head for the coolant-side outputs).
     """
 
     output: str
     std_K: float
     lead_fraction: float
     source: str
+    lead_of: str = ""  # "": the output's own node
+    lag_s: float = 0.0
+
+    @property
+    def lead_output(self) -> str:
+        return self.lead_of or self.output
 
 
-_DEFAULT_STRUCTURE_SOURCE = "default structure error of a vehicle file that states none"
-#: (std_K, lead_fraction) of each output for a file that does not state its own.
-DEFAULT_STRUCTURE: Mapping[str, tuple[float, float]] = {
-    "stagnant_coolant": (1.0, 0.25),
-    "valve_bridge": (3.0, 0.25),
-    "coolant_engine_out_model": (0.5, 0.0),
-    "oil": (2.0, 0.10),
+#: Unmodelled heat into the coolant, 1-sigma as a fraction of the wall heat, for a file that
+#: states none.
+_DEFAULT_COOLANT_HEAT = ParameterPrior(
+    "coolant_heat", 0.15, "default: heat exchangers on the coolant the file does not declare"
+)
+_DEFAULT_STRUCTURE_SOURCE = (
+    "default: the model-structure error measured for the reference vehicle against the "
+    "independent plant (docs/sigma.md)"
+)
+#: (std_K, lead_fraction, lead_of, lag_s) of each output for a file that states none.
+DEFAULT_STRUCTURE: Mapping[str, tuple[float, float, str, float]] = {
+    "stagnant_coolant": (0.5, 0.03, "valve_bridge", 2.0),
+    "valve_bridge": (1.0, 0.25, "valve_bridge", 10.0),
+    "coolant_engine_out_model": (1.0, 0.01, "valve_bridge", 2.0),
+    "oil": (2.0, 0.03, "valve_bridge", 10.0),
 }
 
 
 def _default_structure() -> tuple[StructureError, ...]:
-    return tuple(
-        StructureError(name, *DEFAULT_STRUCTURE[name], _DEFAULT_STRUCTURE_SOURCE)
-        for name in OUTPUTS
-    )
+    out = []
+    for name in OUTPUTS:
+        std_K, fraction, lead_of, lag_s = DEFAULT_STRUCTURE[name]
+        out.append(StructureError(name, std_K, fraction, _DEFAULT_STRUCTURE_SOURCE, lead_of, lag_s))
+    return tuple(out)
 
 
 @dataclass(frozen=True)
@@ -128,6 +149,7 @@ class Uncertainty:
     correlation: tuple[tuple[float, ...], ...]  # over `priors`, symmetric, unit diagonal
     limits_K: Mapping[str, float]
     structure: tuple[StructureError, ...] = field(default_factory=_default_structure)
+    coolant_heat: ParameterPrior = field(default_factory=lambda: _DEFAULT_COOLANT_HEAT)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -193,17 +215,26 @@ def uncertainty_from_table(t: Table | None) -> Uncertainty:
     structure = []
     st_t = t.optional_table("structure") if t is not None else None
     for name in OUTPUTS:
-        std_K, fraction = DEFAULT_STRUCTURE[name]
+        std_K, fraction, lead_of, lag_s = DEFAULT_STRUCTURE[name]
         source = _DEFAULT_STRUCTURE_SOURCE
         entry = st_t.optional_table(name) if st_t is not None else None
         if entry is not None:
             std_K = entry.number("std_K", 0.0, 100.0)
             fraction = entry.number("lead_fraction", 0.0, 2.0, default=0.0)
+            lead_of = entry.string("lead_of", OUTPUTS, default=name)
+            lag_s = entry.number("lag_s", 0.0, 600.0, default=0.0)
             source = entry.string("source")
             entry.finish(ignore=("note",))
-        structure.append(StructureError(name, std_K, fraction, source))
+        structure.append(StructureError(name, std_K, fraction, source, lead_of, lag_s))
     if st_t is not None:
         st_t.finish()
+    coolant_heat = _DEFAULT_COOLANT_HEAT
+    ch_t = t.optional_table("coolant_heat") if t is not None else None
+    if ch_t is not None:
+        coolant_heat = ParameterPrior(
+            "coolant_heat", ch_t.number("std", 0.0, 2.0), ch_t.string("source")
+        )
+        ch_t.finish(ignore=("note",))
     if t is not None:
         t.finish(ignore=("note",))
     return Uncertainty(
@@ -211,4 +242,5 @@ def uncertainty_from_table(t: Table | None) -> Uncertainty:
         correlation=tuple(tuple(float(x) for x in row) for row in corr),
         limits_K=limits,
         structure=tuple(structure),
+        coolant_heat=coolant_heat,
     )

@@ -283,7 +283,7 @@ class ServiceCore:
         ):
             self._reinit(verdict, t_ns, "state not finite or out of bounds")
             return self._supervisor.on_model(t_ns, _INVALID)
-        sigma = self._update_sigma(state)
+        sigma = self._update_sigma(state, dt_s)
         final = self._supervisor.on_model(
             t_ns,
             ModelCheck.from_step(
@@ -377,8 +377,10 @@ class ServiceCore:
             sigma_rule=self._sigma_rule,
         )
 
-    def _update_sigma(self, state: State) -> list[float]:
-        self._model_sigma_K = sigma = self._output_sigma.sigmas_K(self._observer, state.temps_K)
+    def _update_sigma(self, state: State, dt_s: float = 0.0) -> list[float]:
+        """The outputs' sigmas after a step of ``dt_s`` (0: a new state)."""
+        sigma = self._output_sigma.sigmas_K(self._observer, state.temps_K, dt_s)
+        self._model_sigma_K = sigma
         return sigma
 
     def _node_std_K(self) -> FloatArray:

@@ -58,8 +58,16 @@ class SigmaRule:
     def qualifiers(
         self, base: tuple[Qualifier, Qualifier, Qualifier, Qualifier], sigmas: OutputSigmas | None
     ) -> Qualifiers:
-        """The qualifiers of the outputs whose mode gives ``base`` (None: no sigma yet)."""
-        got = NOT_AVAILABLE if sigmas is None else sigmas
+        """The qualifiers of the outputs whose mode gives ``base`` (None: no sigma yet).
+
+        :meth:`qualifier` for each output, spelt out: this runs twice per tick."""
+        s0, s1, s2, s3 = NOT_AVAILABLE if sigmas is None else sigmas
+        l0, l1, l2, l3 = self.limits_K
+        q0, q1, q2, q3 = base
+        valid, degraded = Qualifier.VALID, Qualifier.DEGRADED
         return Qualifiers(
-            *(self.qualifier(b, s, lim) for b, s, lim in zip(base, got, self.limits_K, strict=True))
+            degraded if q0 is valid and not s0 <= l0 else q0,
+            degraded if q1 is valid and not s1 <= l1 else q1,
+            degraded if q2 is valid and not s2 <= l2 else q2,
+            degraded if q3 is valid and not s3 <= l3 else q3,
         )
