@@ -7,7 +7,8 @@ second soak. The estimator is the nominal model, run open loop and with the Kalm
 by the truth's engine-out coolant plus sensor noise, rounded to the DBC's 0.1 K; then again
 with a deliberately wrong model parameter (the wall heat 30 % low); the filter also without its
 heat-input bias state. Figures: RMS and maximum errors of the valve-bridge and
-stagnant-coolant temperatures, and the filter's cost per tick.
+stagnant-coolant temperatures, and the filter's cost per tick (with the vehicle file's parameter
+uncertainty carried in its covariance, as the service runs it).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from vtms_ecu.model.linalg import FloatArray
 from vtms_ecu.model.network import Inputs, Model, State
 from vtms_ecu.model.observer import Observer, ObserverParams
 from vtms_ecu.model.params import ENGINE_OUTLET, HEAD_JACKET, VALVE_BRIDGE, ThermalParams
+from vtms_ecu.model.uncertainty import Uncertainty
 from vtms_ecu.vehicle import load_vehicle
 
 AMBIENT_K = 283.15  # 10 degC: a cool day, a long warm-up
@@ -124,11 +126,12 @@ def _estimate(
     dt: float,
     measured: FloatArray | None,
     params: ObserverParams | None = None,
+    uncertainty: Uncertainty | None = None,
 ) -> tuple[FloatArray, float]:
     """Temperatures along the run (open loop if ``measured`` is None); seconds per step."""
     state = State.uniform(AMBIENT_K)
     out = np.empty((len(inputs), 12))
-    observer = Observer(model, params) if measured is not None else None
+    observer = Observer(model, params, uncertainty) if measured is not None else None
     start = time.perf_counter()
     for k, u in enumerate(inputs):
         if observer is None:
@@ -168,7 +171,7 @@ def run(quick: bool) -> Report:
     ):
         model = Model(params)
         open_loop, _ = _estimate(model, inputs, dt, None)
-        closed, per_step = _estimate(model, inputs, dt, measured)
+        closed, per_step = _estimate(model, inputs, dt, measured, None, vehicle.uncertainty)
         no_bias, _ = _estimate(
             model, inputs, dt, measured, ObserverParams(estimate_heat_bias=False)
         )

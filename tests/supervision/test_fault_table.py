@@ -279,8 +279,9 @@ def check_row(rig: Rig, row: Row) -> None:
         assert min(p.temps_degC["ValveBridgeTemp"] for p in late) >= valve_before - 0.5
     row.clear(rig)
     after = rig.run(row.recover_s + 3.0)
-    # Recovered: NORMAL, and each output Valid where its sigma is within its limit (the
-    # engine-out coolant, held by the sensor, always is), Degraded where it is not.
+    # Recovered: NORMAL, and each output Valid where its sigma is within its limit, Degraded
+    # where it is not (at this warm part load the uncalibrated model's valve bridge and its
+    # coolant-side outputs are not within theirs: docs/sigma.md).
     limits = rig.core.vehicle.uncertainty.limits_K
     recovered = [
         p
@@ -288,7 +289,6 @@ def check_row(rig: Rig, row: Row) -> None:
         if p.faults == F(0)
         and p.mode is ServiceMode.NORMAL
         and p.qualifiers == allowed_by_sigma(p, limits)
-        and p.qualifiers[2] is Q0
     ]
     assert recovered, (after[-1].faults, after[-1].mode)
     recovered_s = (recovered[0].t_ns - during[-1].t_ns) / 1e9

@@ -17,6 +17,8 @@ in the name. Glossary of the SI quantities this layer produces and consumes
     temp_coolant_engine_out_model_K  CoolantTempEngineOutModel  modelled coolant, engine out [K]
     temp_oil_K                       OilTempModel               modelled sump oil [K]
     loop_lag_s                       LoopLag                    lag of the real-time step [s]
+    sigmas_K.<output>                <Temp>Sigma                1-sigma of a virtual temperature [K]
+                                                                (a difference: K on both sides)
 """
 
 from __future__ import annotations

@@ -72,6 +72,7 @@ class ObserverParams:
     relinearise_s: float = 5.0  # plus at once when the engine or the coolant flow starts/stops
     fd_delta_K: float = 0.05
     fd_delta_sigma: float = 0.25  # a parameter's finite-difference step, in its prior 1-sigma
+    innovation_time_s: float = 30.0  # the mean square innovation's first-order lag
 
 
 class ObserverStep(NamedTuple):
@@ -154,6 +155,9 @@ class Observer:
         self._h = np.zeros(n)
         self._h[p.measured_node] = 1.0
         self.theta = 0.0
+        #: Mean square of the used innovations [K^2] (first-order lag, innovation_time_s):
+        #: how well the model tracks its sensor, kept across resets.
+        self.innovation_ms_K2 = 0.0
         self._f: FloatArray | None = None
         self._f_age_s = math.inf
         self._regime: tuple[bool, bool] | None = None
@@ -248,6 +252,8 @@ class Observer:
                     self.theta = min(max(self.theta + float(dx[n]), -lim), lim)
                 corrected = True
                 self.updates += 1
+                a = min(dt_s / p.innovation_time_s, 1.0)
+                self.innovation_ms_K2 += a * (innovation * innovation - self.innovation_ms_K2)
             else:
                 self.rejected += 1
         if not corrected or self.updates % 64 == 0:

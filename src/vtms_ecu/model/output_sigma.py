@@ -3,7 +3,7 @@ plus the vehicle file's model-structure error (model/uncertainty.py, docs/sigma.
 
     sigma_i^2 = P_ii + |W_i|^2                                    (observer, parameters)
               + std_K_i^2 + (lead_fraction_i * |T_lead_i - T_engine_out|)^2
-              + (lag_s_i * |r_i|)^2                                (structure)
+              + (lag_s_i * |r_i|)^2 + (innovation_fraction_i * rms_innovation)^2   (structure)
 
 P + W W' is the observer's error covariance with the parameters' part (model/covariance.py).
 r_i is the node's rate of change, dT/dt averaged with a first-order lag of RATE_TIME_S (the
@@ -45,6 +45,7 @@ class OutputSigma:
                 by_name[name].std_K ** 2,
                 by_name[name].lead_fraction,
                 by_name[name].lag_s,
+                by_name[name].innovation_fraction ** 2,
             )
             for name in OUTPUTS
         )
@@ -53,17 +54,17 @@ class OutputSigma:
 
     def structure_K(self, temps_K: FloatArray) -> list[float]:
         """The structure term of each output at these temperatures and the current rate [K]."""
-        return [math.sqrt(v) for v in self._structure_var(temps_K.tolist())]
+        return [math.sqrt(v) for v in self._structure_var(temps_K.tolist(), 0.0)]
 
-    def _structure_var(self, temps: list[float]) -> list[float]:
+    def _structure_var(self, temps: list[float], innovation_ms_K2: float) -> list[float]:
         out = temps[ENGINE_OUTLET]
         var = []
-        for (_node, lead_node, std2, fraction, lag_s), rate in zip(
+        for (_node, lead_node, std2, fraction, lag_s, innov2), rate in zip(
             self._terms, self.rate_K_per_s, strict=True
         ):
             lead = fraction * (temps[lead_node] - out)
             lagged = lag_s * rate
-            var.append(std2 + lead * lead + lagged * lagged)
+            var.append(std2 + lead * lead + lagged * lagged + innov2 * innovation_ms_K2)
         return var
 
     def _follow(self, temps: list[float], dt_s: float) -> None:
@@ -86,5 +87,7 @@ class OutputSigma:
         noise = observer.variance(self._nodes).tolist()
         return [
             math.sqrt(v) if v >= 0.0 else math.nan
-            for v in map(float.__add__, noise, self._structure_var(temps))
+            for v in map(
+                float.__add__, noise, self._structure_var(temps, observer.innovation_ms_K2)
+            )
         ]

@@ -21,12 +21,14 @@ posterior), and per published virtual temperature the sigma above which it is on
     lead_fraction = 0.25   # a part proportional to a lead over the engine-out coolant ...
     lead_of = "valve_bridge"   # ... of this output's node (default: the output's own)
     lag_s = 10.0           # a part lag_s * |dT/dt| (the output's rate, 10 s mean): dynamics
+    innovation_fraction = 0.0  # a part of the rms innovation (30 s): the model off its sensor
     source = "independent plant, tuning routes: ..."
 
 The structure term is the model-structure error left when every parameter is right (a heat
 path the network lumps, a gas-side law it does not have, a sensor lag it does not model):
 
     sigma_struct^2 = std_K^2 + (lead_fraction * |T_lead_of - T_engine_out|)^2 + (lag_s * |dT/dt|)^2
+                   + (innovation_fraction * rms innovation)^2
 
 it adds to the observer's and the parameters' variance (docs/sigma.md). A file without the
 section (or without a parameter or an output) gets the defaults below, each with its source;
@@ -108,6 +110,7 @@ class StructureError:
     source: str
     lead_of: str = ""  # "": the output's own node
     lag_s: float = 0.0
+    innovation_fraction: float = 0.0
 
     @property
     def lead_output(self) -> str:
@@ -123,20 +126,25 @@ _DEFAULT_STRUCTURE_SOURCE = (
     "default: the model-structure error measured for the reference vehicle against the "
     "independent plant (docs/sigma.md)"
 )
-#: (std_K, lead_fraction, lead_of, lag_s) of each output for a file that states none.
-DEFAULT_STRUCTURE: Mapping[str, tuple[float, float, str, float]] = {
-    "stagnant_coolant": (0.5, 0.03, "valve_bridge", 2.0),
-    "valve_bridge": (1.0, 0.25, "valve_bridge", 10.0),
-    "coolant_engine_out_model": (1.0, 0.01, "valve_bridge", 2.0),
-    "oil": (2.0, 0.03, "valve_bridge", 10.0),
+#: (std_K, lead_fraction, lead_of, lag_s, innovation_fraction) of each output for a file that
+#: states none: those measured for the reference vehicle.
+DEFAULT_STRUCTURE: Mapping[str, tuple[float, float, str, float, float]] = {
+    "stagnant_coolant": (2.0, 0.03, "valve_bridge", 0.0, 3.0),
+    "valve_bridge": (3.0, 0.25, "valve_bridge", 0.0, 3.0),
+    "coolant_engine_out_model": (0.0, 0.05, "valve_bridge", 0.0, 3.0),
+    "oil": (3.0, 0.0, "oil", 0.0, 0.0),
 }
 
 
 def _default_structure() -> tuple[StructureError, ...]:
     out = []
     for name in OUTPUTS:
-        std_K, fraction, lead_of, lag_s = DEFAULT_STRUCTURE[name]
-        out.append(StructureError(name, std_K, fraction, _DEFAULT_STRUCTURE_SOURCE, lead_of, lag_s))
+        std_K, fraction, lead_of, lag_s, innovation = DEFAULT_STRUCTURE[name]
+        out.append(
+            StructureError(
+                name, std_K, fraction, _DEFAULT_STRUCTURE_SOURCE, lead_of, lag_s, innovation
+            )
+        )
     return tuple(out)
 
 
@@ -215,7 +223,7 @@ def uncertainty_from_table(t: Table | None) -> Uncertainty:
     structure = []
     st_t = t.optional_table("structure") if t is not None else None
     for name in OUTPUTS:
-        std_K, fraction, lead_of, lag_s = DEFAULT_STRUCTURE[name]
+        std_K, fraction, lead_of, lag_s, innovation = DEFAULT_STRUCTURE[name]
         source = _DEFAULT_STRUCTURE_SOURCE
         entry = st_t.optional_table(name) if st_t is not None else None
         if entry is not None:
@@ -223,9 +231,10 @@ def uncertainty_from_table(t: Table | None) -> Uncertainty:
             fraction = entry.number("lead_fraction", 0.0, 2.0, default=0.0)
             lead_of = entry.string("lead_of", OUTPUTS, default=name)
             lag_s = entry.number("lag_s", 0.0, 600.0, default=0.0)
+            innovation = entry.number("innovation_fraction", 0.0, 10.0, default=0.0)
             source = entry.string("source")
             entry.finish(ignore=("note",))
-        structure.append(StructureError(name, std_K, fraction, source, lead_of, lag_s))
+        structure.append(StructureError(name, std_K, fraction, source, lead_of, lag_s, innovation))
     if st_t is not None:
         st_t.finish()
     coolant_heat = _DEFAULT_COOLANT_HEAT
