@@ -38,6 +38,7 @@ nav:
   - Controls developers:
       - The CAN contract: can-contract.md
       - Plausibility and fallback: supervision.md
+      - The uncertainty of each output: sigma.md
       - Warm start and the state file: warm-start.md
       - Bad input, files and limits: bad-input.md
   - Thermal and calibration:
