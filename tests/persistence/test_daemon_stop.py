@@ -11,8 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from vtms_ecu.persistence.fileformat import LoadStatus
+from vtms_ecu.persistence.fileformat import LoadStatus, encode
 from vtms_ecu.persistence.store import read_state
+
+from .conftest import stored
 
 SRC = Path(__file__).resolve().parents[2] / "src"
 
@@ -36,8 +38,11 @@ def _until_start_decision(proc: subprocess.Popen[str]) -> list[str]:
 
 
 @pytest.mark.slow
-def test_sigterm_saves_the_final_state_and_the_next_start_reads_it(tmp_path, vehicle):
+def test_sigterm_saves_the_final_state_and_the_next_start_reads_it(tmp_path, vehicle, hot_state):
+    # No vehicle on these buses, so no coolant value: the service starts only because a
+    # stored state is there to start from (unchecked).
     path = tmp_path / "state.json"
+    path.write_bytes(encode(stored(vehicle, hot_state)))
     first = _start(path, "stop1")
     _until_start_decision(first)
     stop_ns = time.time_ns()

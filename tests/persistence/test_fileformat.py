@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -54,10 +55,30 @@ def test_round_trip_is_bit_exact(vehicle, hot_state):
 
 def test_file_is_self_describing(vehicle, hot_state):
     doc = json.loads(encode(stored(vehicle, hot_state, NOW_NS)))
-    assert doc["format"] == "vtms_ecu.state" and doc["version"] == 1
+    assert doc["format"] == "vtms_ecu.state" and doc["version"] == 2
+    assert doc["heat_bias"] == 0.0
     assert list(doc["nodes_K"]) == list(NODES)  # every node by name, in kelvin
     assert doc["saved_utc"].endswith("Z")
     assert len(doc["sha256"]) == 64
+
+
+def test_heat_bias_round_trips_and_version_1_files_still_load(vehicle, hot_state):
+    with_bias = dataclasses.replace(stored(vehicle, hot_state, NOW_NS), heat_bias=0.137)
+    back = _decode(encode(with_bias), vehicle)
+    assert back.status is LoadStatus.OK and back.stored.heat_bias == 0.137
+    # A file written before the heat bias was stored: version 1, no such member.
+    doc = json.loads(encode(with_bias))
+    del doc["heat_bias"]
+    doc["version"] = 1
+    old = _decode(_resign(doc), vehicle)
+    assert old.status is LoadStatus.OK, old.reason
+    assert old.stored.heat_bias == 0.0
+    assert np.array_equal(old.stored.state.x, hot_state.x)
+    # Version 2 without it is not a version-2 file; a bias beyond +-100 % is no bias.
+    doc["version"] = 2
+    assert _decode(_resign(doc), vehicle).status is LoadStatus.CORRUPT
+    doc["heat_bias"] = 3.0
+    assert _decode(_resign(doc), vehicle).status is LoadStatus.IMPLAUSIBLE
 
 
 def test_every_single_byte_change_is_caught(vehicle, hot_state):
@@ -92,7 +113,8 @@ def test_random_bytes_never_raise(vehicle, data):
 @pytest.mark.parametrize(
     ("edit", "status"),
     [
-        (lambda d: d.update(version=2), LoadStatus.WRONG_VERSION),
+        (lambda d: d.update(version=3), LoadStatus.WRONG_VERSION),  # a newer writer
+        (lambda d: d.update(heat_bias="x"), LoadStatus.CORRUPT),
         (lambda d: d.update(version="1"), LoadStatus.WRONG_VERSION),
         (lambda d: d.update(format="other.thing"), LoadStatus.WRONG_FORMAT),
         (lambda d: d["vehicle"].update(id="some-other-car"), LoadStatus.OTHER_VEHICLE),

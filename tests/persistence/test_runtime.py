@@ -8,15 +8,16 @@ import numpy as np
 import pytest
 
 from vtms_ecu.model.network import Inputs, State
-from vtms_ecu.model.params import ENGINE_OUTLET
+from vtms_ecu.model.params import ENGINE_OUTLET, HEAD_JACKET, OIL, VALVE_BRIDGE
 from vtms_ecu.offline import cycle_trace
 from vtms_ecu.persistence.fileformat import LoadStatus
-from vtms_ecu.persistence.runtime import StartGate, StatePersistence
-from vtms_ecu.persistence.warmstart import PUBLISHED_NODES, StartKind
+from vtms_ecu.persistence.runtime import StatePersistence
+from vtms_ecu.persistence.warmstart import StartKind
 
 from .conftest import AMBIENT_K
 
 NS = 1_000_000_000
+PUBLISHED_NODES = (HEAD_JACKET, VALVE_BRIDGE, ENGINE_OUTLET, OIL)
 WALL0_NS = 1_765_000_000 * NS
 
 
@@ -118,7 +119,7 @@ def test_stop_and_resume_at_once_is_continuous(tmp_path, vehicle, model, gap_s):
     measured = float(reference[back_at].temps_K[ENGINE_OUTLET])
     plan = resumed.plan(WALL0_NS + round(gap_s * NS), measured, AMBIENT_K)
     assert plan.kind is StartKind.WARM
-    assert StartGate(model, plan).complete
+    assert plan.uncertainty_K == resumed.params.sensor_tolerance_K  # trusted as measured
 
     state = plan.state
     worst = 0.0

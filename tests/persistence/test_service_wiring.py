@@ -91,7 +91,7 @@ def _quals(status):
     }
 
 
-def test_cold_start_holds_init_until_converged_then_saves(db, vehicle, tmp_path):
+def test_cold_start_is_degraded_until_converged_then_saves(db, vehicle, tmp_path):
     wall = WallClock(WALL0_NS)
     path = tmp_path / "state.json"
     core, persist = _service(db, vehicle, path, wall, save_period_s=10.0)
@@ -99,14 +99,17 @@ def test_cold_start_holds_init_until_converged_then_saves(db, vehicle, tmp_path)
     statuses = _run(db, core, persist, wall, _frames(db, 120.0, coolant_degC=60.0))
     assert persist.plan is not None and persist.plan.kind is StartKind.COLD
     assert core.model_state is not None
-    # The supervision leaves INIT after a second or so; the start gate holds INIT (and
-    # qualifier 3) until the idling engine's coolant has mixed and the metal followed it.
+    # INIT ends with the coolant's second frame. The idling engine's coolant is 40 K above
+    # ambient: nothing is known of the head's coolant at first, so it is Degraded (never
+    # Valid) until its sigma is within its limit. (The valve bridge's lead over the coolant
+    # at idle is small: it is valid at once.)
     in_init = [t for t, s in statuses if _mode(s) == ServiceMode.INIT]
-    assert in_init and max(in_init) > 3.0
-    assert all(_quals(s) == {3} for t, s in statuses if t <= max(in_init))
-    done = [s for t, s in statuses if t > max(in_init) + 5.0]
-    assert done and all(_mode(s) != ServiceMode.INIT for s in done)
-    assert all(_quals(s) == {0} for s in done[-10:])  # nothing else wrong: valid
+    assert max(in_init, default=0.0) <= 0.2
+    valid_from = min(t for t, s in statuses if _quals(s) == {0})
+    assert valid_from > 0.5
+    early = [s for t, s in statuses if 0.1 < t < 0.5]
+    assert early and all(int(s["StagnantCoolantTempQual"]) == 1 for s in early)
+    assert all(_quals(s) == {0} for t, s in statuses if t >= valid_from)  # nothing else wrong
     # Saved every 10 s from the first step of the model on, on the fake wall clock.
     doc = json.loads(path.read_bytes())
     assert WALL0_NS + 100 * NS <= doc["saved_wall_time_ns"] <= WALL0_NS + 121 * NS
@@ -142,8 +145,7 @@ def test_warm_restart_after_30_min_continues_from_the_cool_down(db, vehicle, tmp
     expected = persist.store.cooldown.propagate(stored.state, 1800.0, stored.temp_ambient_K)
     coolant_degC = float(expected.temps_K[ENGINE_OUTLET]) - 273.15 + 1.0  # a sensor error
     statuses = _run(db, core, persist, wall, _frames(db, 20.0, coolant_degC))
-    assert persist.plan.kind is StartKind.WARM
-    assert persist.gate.complete
+    assert persist.plan.kind is StartKind.WARM and not persist.untrusted
     # No hold-back: the status goes from INIT straight to what supervision says.
     last = statuses[-1][1]
     assert _mode(last) == ServiceMode.NORMAL and _quals(last) == {0}
@@ -176,5 +178,5 @@ def test_bad_file_is_set_aside_and_the_start_is_cold(db, vehicle, tmp_path):
     assert outcome.status is LoadStatus.TRUNCATED and outcome.set_aside_as.exists()
     _run(db, core, persist, wall, _frames(db, 15.0, coolant_degC=20.0))
     assert persist.plan.kind is StartKind.COLD
-    assert persist.gate.complete  # a soaked engine: nothing to converge
+    assert core.converged.all  # a soaked engine: nothing to converge
     assert path.exists() and json.loads(path.read_bytes())["format"] == "vtms_ecu.state"

@@ -73,7 +73,7 @@ def _bad_files(vehicle, hot_state):
     return {
         LoadStatus.TRUNCATED: good[: len(good) // 2],
         LoadStatus.CORRUPT: good.replace(b'"oil": 3', b'"oil": 4'),
-        LoadStatus.WRONG_VERSION: good.replace(b'"version": 1', b'"version": 9'),
+        LoadStatus.WRONG_VERSION: good.replace(b'"version": 2', b'"version": 9'),
         LoadStatus.OTHER_VEHICLE: _resign(other),
         LoadStatus.FUTURE_DATED: future,
     }

@@ -96,8 +96,8 @@ def test_warm_restarts_start_from_the_sensor_without_a_fault(warm_restarts, vehi
         assert persist.plan.state.temps_K[ENGINE_OUTLET] == pytest.approx(first_degC + 273.15)
         # No fault of any kind: no restored-state, model-state, divergence or sensor fault.
         assert faults == FaultFlag(0), (name, faults)
-        # The start gate ends on its own within the window (the pump runs from the start).
-        assert persist.gate is not None and persist.gate.complete, name
+        # Every output converges within the window (the pump runs from the start).
+        assert persist.core.converged.all, (name, persist.core.output_sigma)
         assert modes[-1][1] is ServiceMode.NORMAL, name
         # The first minute, where the initial state dominates: the model stays within the
         # OBD-style rationality band (10 K) of the sensor ...

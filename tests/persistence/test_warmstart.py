@@ -1,16 +1,16 @@
-"""The start decision and the convergence that ends a start."""
+"""The start decision, its uncertainty, and how fast the observer forgets it."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from vtms_ecu.canio.faults import FaultFlag, Qualifier, ServiceMode
 from vtms_ecu.model.network import Inputs
-from vtms_ecu.model.params import ENGINE_OUTLET
+from vtms_ecu.model.observer import Observer
+from vtms_ecu.model.params import ENGINE_OUTLET, HEAD_JACKET, VALVE_BRIDGE
 from vtms_ecu.persistence.fileformat import Decoded, LoadStatus, decode, encode
-from vtms_ecu.persistence.runtime import StartGate
-from vtms_ecu.persistence.warmstart import StartKind, StartParams, plan_start
+from vtms_ecu.persistence.warmstart import StartKind, StartParams, plan_start, recheck
+from vtms_ecu.supervision.convergence import DEFAULT_SIGMA_LIMITS, OutputSigma
 
 from .conftest import AMBIENT_K, stored
 
@@ -25,12 +25,23 @@ def _decoded(vehicle, state) -> Decoded:
     return decode(data, vehicle_id=vehicle.id, vehicle_digest=vehicle.digest, now_wall_ns=None)
 
 
-def _run(model, gate, state, inputs, seconds, dt_s=0.1):
+def _observer(model, plan):
+    obs = Observer(model)
+    obs.reset(std_K=np.array(plan.std_K))
+    return obs
+
+
+def _run(obs, state, inputs, seconds, dt_s=0.1):
+    """Observe ``seconds`` with the sensor reading what the model predicts (the covariance
+    does not depend on the values); returns the state and whether every output converged."""
     for _ in range(round(seconds / dt_s)):
-        after, _ = model.step(state, inputs, dt_s)
-        gate.step(state, after, inputs, dt_s)
-        state = after
-    return state
+        predicted, _ = obs.model.step(state, inputs, dt_s)
+        state = obs.step(state, inputs, dt_s, float(predicted.temps_K[ENGINE_OUTLET])).state
+    std = obs.std_K
+    sigma = OutputSigma(
+        float(std[HEAD_JACKET]), float(std[VALVE_BRIDGE]), float(std[ENGINE_OUTLET])
+    )
+    return state, DEFAULT_SIGMA_LIMITS.converged(sigma).all
 
 
 @pytest.mark.parametrize("soak_s", [1800.0, 7200.0, 43200.0])
@@ -58,15 +69,16 @@ def test_block_heater_is_detected_and_reinitialised(vehicle, model, cooldown, ho
     assert plan.state.temps_K[ENGINE_OUTLET] == heated
     assert plan.predicted_coolant_K is not None and plan.predicted_coolant_K < AMBIENT_K + 1.0
 
-    gate = StartGate(model, plan)
-    assert gate.fault == FaultFlag.RESTORED_STATE_UNTRUSTED
-    assert gate.min_qualifier == Qualifier.DEGRADED and gate.mode == ServiceMode.DEGRADED
-    state = _run(model, gate, plan.state, ENGINE_OFF, 120.0)
-    assert not gate.complete  # no flow: the head and the valve bridge remain unknown
-    _run(model, gate, state, IDLE, 120.0)
-    assert gate.complete  # the pump mixes the coolant, the metal follows within a minute
-    assert gate.fault == FaultFlag(0) and gate.min_qualifier == Qualifier.VALID
-    assert gate.mode is None
+    # Every node but the measured one is uncertain by at least the gap to the cool-down.
+    gap = heated - plan.predicted_coolant_K
+    assert plan.std_K[ENGINE_OUTLET] == 1.0
+    assert min(np.delete(plan.std_K, ENGINE_OUTLET)) >= gap
+
+    obs = _observer(model, plan)
+    state, converged = _run(obs, plan.state, ENGINE_OFF, 120.0)
+    assert not converged  # no flow: the head and the valve bridge remain unknown
+    _, converged = _run(obs, state, IDLE, 120.0)
+    assert converged  # the pump mixes the coolant, the metal follows within two minutes
 
 
 def test_colder_than_the_cool_down_allows_is_reinitialised(vehicle, cooldown, hot_state):
@@ -106,7 +118,7 @@ def test_no_coolant_measurement_takes_the_stored_state_unchecked(
     assert plan.kind is StartKind.UNCHECKED and plan.untrusted
     expected = cooldown.propagate(hot_state, 600.0, AMBIENT_K)  # toward the stored ambient
     assert np.array_equal(plan.state.temps_K, expected.temps_K)
-    assert StartGate(model, plan).fault == FaultFlag.RESTORED_STATE_UNTRUSTED
+    assert plan.heat_bias == 0.0  # the conftest's file is a version-2 one without a bias
 
 
 @pytest.mark.parametrize(
@@ -119,21 +131,68 @@ def test_no_usable_file_is_a_cold_start_in_init(model, cooldown, status):
     # A first start is no fault; a file that was there but unusable is reported meanwhile.
     assert plan.untrusted is (status is not LoadStatus.MISSING)
     assert plan.state.temps_K[ENGINE_OUTLET] == coolant
-    gate = StartGate(model, plan)
-    assert gate.mode == ServiceMode.INIT and gate.min_qualifier == Qualifier.NOT_AVAILABLE
-    expected = FaultFlag.RESTORED_STATE_UNTRUSTED if plan.untrusted else FaultFlag(0)
-    assert gate.fault == expected
-    _run(model, gate, plan.state, IDLE, 120.0)
-    assert gate.complete and gate.mode is None and gate.fault == FaultFlag(0)
+    obs = _observer(model, plan)
+    _, converged = _run(obs, plan.state, IDLE, 0.1)
+    assert not converged  # 35 K of excess over ambient: the head is not known at once
+    _, converged = _run(obs, plan.state, IDLE, 120.0)
+    assert converged
 
 
-def test_cold_start_of_a_soaked_engine_is_complete_at_once(model, cooldown):
+def test_cold_start_of_a_soaked_engine_is_converged_at_once(model, cooldown):
     plan = plan_start(cooldown, None, SAVED_NS, AMBIENT_K + 0.5, AMBIENT_K)
     assert plan.kind is StartKind.COLD
-    assert StartGate(model, plan).complete
+    _, converged = _run(_observer(model, plan), plan.state, ENGINE_OFF, 0.1)
+    assert converged
 
 
 def test_nothing_measured_is_not_a_crash(model, cooldown):
     plan = plan_start(cooldown, None, SAVED_NS, float("nan"), None)
     assert plan.kind is StartKind.COLD and np.all(np.isfinite(plan.state.temps_K))
-    assert not StartGate(model, plan).complete
+    assert plan.uncertainty_K >= 50.0
+
+
+def test_a_running_engine_puts_the_metal_halfway_to_its_lead(model, cooldown):
+    coolant = AMBIENT_K + 68.0
+    load = Inputs(2000 * np.pi / 30, 8.0e5, 80 / 3.6, AMBIENT_K, True)
+    still = plan_start(cooldown, None, SAVED_NS, coolant, AMBIENT_K)
+    running = plan_start(cooldown, None, SAVED_NS, coolant, AMBIENT_K, running=load)
+    vb_still = still.state.temps_K[VALVE_BRIDGE]
+    vb_running = running.state.temps_K[VALVE_BRIDGE]
+    # At 2000 rpm and 8 bar the valve bridge leads the coolant by some 90 K: the start puts
+    # it halfway (45 K above), uncertain by the spread of a uniform between 0 and 90 K.
+    assert 30.0 < vb_running - coolant < 60.0
+    assert vb_still <= coolant
+    lead = 2.0 * (vb_running - coolant)
+    assert running.std_K[VALVE_BRIDGE] == pytest.approx(lead / np.sqrt(12.0) + 1.0)
+    assert "engine runs" in running.reason
+
+
+def test_a_restart_while_the_engine_runs_is_halfway_to_the_state_as_saved(
+    vehicle, cooldown, hot_state
+):
+    # Saved 10 s ago: the cool-down and the state as saved both fit the coolant reading.
+    load = Inputs(2000 * np.pi / 30, 8.0e5, 80 / 3.6, AMBIENT_K, True)
+    now = SAVED_NS + 10 * NS
+    measured = float(hot_state.temps_K[ENGINE_OUTLET])
+    decoded = _decoded(vehicle, hot_state)
+    off = plan_start(cooldown, decoded, now, measured, AMBIENT_K)
+    on = plan_start(cooldown, decoded, now, measured, AMBIENT_K, running=load)
+    assert off.kind is on.kind is StartKind.WARM and not on.untrusted
+    assert set(off.std_K) == {1.0}  # the engine stands: the cool-down is what happened
+    predicted = cooldown.propagate(hot_state, 10.0, AMBIENT_K).temps_K
+    expected = 0.5 * (predicted + hot_state.temps_K)
+    assert np.allclose(on.state.temps_K, expected)
+    spread = np.abs(hot_state.temps_K - predicted)
+    assert np.allclose(on.std_K, spread / np.sqrt(12.0) + 1.0)
+
+
+def test_a_late_coolant_value_rechecks_an_unchecked_start(vehicle, cooldown, hot_state):
+    plan = plan_start(cooldown, _decoded(vehicle, hot_state), SAVED_NS + 600 * NS, None, None)
+    assert plan.kind is StartKind.UNCHECKED
+    model_out = float(plan.state.temps_K[ENGINE_OUTLET])
+    confirmed = recheck(cooldown, plan, plan.state, model_out + 2.0, AMBIENT_K)
+    assert confirmed.kind is StartKind.WARM and not confirmed.untrusted
+    assert confirmed.state is plan.state and "re-checked" in confirmed.reason
+    refuted = recheck(cooldown, plan, plan.state, model_out - 30.0, AMBIENT_K)
+    assert refuted.kind is StartKind.REINIT and refuted.untrusted
+    assert refuted.state.temps_K[ENGINE_OUTLET] == model_out - 30.0

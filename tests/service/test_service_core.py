@@ -61,7 +61,10 @@ def test_inputs_decoded_to_si_and_mode_normal(core, inputs, db) -> None:
     assert si["fan_duty"] == 0.0
     last = decode(db, ticks[-1][1])
     assert last["VirtualTempStatus"]["ServiceMode"] == ServiceMode.NORMAL
-    assert last["VirtualTempStatus"]["ValveBridgeTempQual"] == Qualifier.VALID
+    assert last["VirtualTempStatus"]["StagnantCoolantTempQual"] == Qualifier.VALID
+    # The engine already ran at 2000 rpm and 8 bar when the service started: how far the
+    # valve bridge leads the coolant is not known yet (its sigma is above its limit).
+    assert last["VirtualTempStatus"]["ValveBridgeTempQual"] == Qualifier.DEGRADED
     # Started cold from the measured 20 degC coolant, one second ago: still close to it.
     temps = last["VirtualTemps"]
     assert 19.0 < temps["CoolantTempEngineOutModel"] < 25.0
@@ -177,8 +180,9 @@ def test_outputs_at_their_cycle_with_consecutive_e2e_counters(db, vehicle, input
         checker = E2EChecker(e2e_data_id(message), 8)
         statuses = {checker.check(f.data) for _, f in sent if f.arbitration_id == message.frame_id}
         assert statuses == {E2EStatus.INITIAL, E2EStatus.OK}
-    # Ticks at 0, 50, ..., 2000 ms; the model starts at the first (every input came at 0).
-    assert core.counters()["model.steps"] == 40
+    # Ticks at 0, 50, ..., 2000 ms; the model starts at 100 ms, when the coolant's second
+    # frame confirms the first one, and steps from the next tick on.
+    assert core.counters()["model.steps"] == 38
 
 
 def test_input_ages_at_the_latest_tick(core, inputs) -> None:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from vtms_ecu.canio.dbc import load_database
 from vtms_ecu.canio.si import si_inputs
+from vtms_ecu.supervision.convergence import OutputSigma
 from vtms_ecu.supervision.inputs import INPUT_SIGNALS, SupervisionParams
 from vtms_ecu.supervision.model_monitor import ModelCheck
 from vtms_ecu.supervision.supervisor import Supervisor, TickVerdict
@@ -64,7 +65,8 @@ class Harness:
 
     ``values`` can be changed between runs; messages in ``mute`` are not sent, those in
     ``corrupt`` are sent as E2E-rejected frames. ``model_K`` (a number or a function of the
-    verdict) is reported as the model's engine-out coolant after each tick.
+    verdict) is reported as the model's engine-out coolant after each tick, ``sigma`` as the
+    outputs' sigma before each (default: converged, so that the rules alone decide).
     """
 
     sup: Supervisor
@@ -76,6 +78,7 @@ class Harness:
     corrupt: set[str] = field(default_factory=set)
     model_K: float | Callable[[TickVerdict], float] | None = None
     flowing: bool = True
+    sigma: OutputSigma | None = field(default_factory=lambda: OutputSigma(0.5, 0.5, 0.5))
     history: list[TickVerdict] = field(default_factory=list)
 
     def run(self, seconds: float) -> list[TickVerdict]:
@@ -89,6 +92,7 @@ class Harness:
                     usable = name not in self.corrupt
                     self.sup.on_frame(name, self.t_ns, usable, self.values[name] if usable else {})
             if self.t_ns % TICK_NS == 0:
+                self.sup.report_sigma(self.sigma)
                 verdict = self.sup.on_tick(self.t_ns)
                 if self.model_K is not None:
                     model = self.model_K(verdict) if callable(self.model_K) else self.model_K

@@ -8,7 +8,9 @@ import pytest
 from sv_harness import FALLBACK_BMEP, FALLBACK_SPEED, MS, Harness, S, make_supervisor
 
 from vtms_ecu.canio.faults import FaultFlag, Qualifier, ServiceMode
+from vtms_ecu.supervision.convergence import OutputSigma
 from vtms_ecu.supervision.model_monitor import ModelCheck
+from vtms_ecu.supervision.supervisor import Qualifiers
 
 F = FaultFlag
 
@@ -36,16 +38,78 @@ def test_init_until_every_message_was_seen_then_normal(harness: Harness) -> None
     assert harness.last.measurement_K == pytest.approx(358.15)
 
 
-def test_init_ends_after_the_startup_window_with_substitutes() -> None:
+def test_init_waits_briefly_for_the_other_inputs_then_substitutes() -> None:
     h = Harness(make_supervisor(), mute={"VehicleData"})
+    h.run(0.6)  # the coolant confirmed by its second frame at 0.2 s: 0.5 s for the others
+    assert h.last.mode is ServiceMode.INIT
+    assert "VehicleData" in h.sup.start_waiting_for(h.t_ns)
+    h.run(0.1)
+    assert h.last.mode is ServiceMode.DEGRADED
+    assert h.last.inputs["vehicle_speed_m_s"] == 0.0  # no ram air: the conservative side
+    assert h.last.inputs["temp_ambient_K"] == pytest.approx(313.15)  # never seen: hot default
+    assert [v.t_ns for v in h.history if v.start_model] == [700 * MS]
+    h.run(0.6)
+    assert h.last.faults & F.VEHICLE_DATA_TIMEOUT
+
+
+def test_no_start_without_a_plausible_coolant_however_long() -> None:
+    h = Harness(make_supervisor(), mute={"CoolantData"})
+    h.run(60.0)  # every other input there, for a minute
+    assert all(v.mode is ServiceMode.INIT and not v.start_model for v in h.history)
+    assert all(v.qualifiers == Qualifiers.all(Qualifier.NOT_AVAILABLE) for v in h.history)
+    assert "no frame yet" in h.sup.start_waiting_for(h.t_ns)
+    h.mute.clear()
+    h.run(0.3)
+    starts = [v for v in h.history if v.start_model]
+    # The first frame at 60.1 s, confirmed by the second at 60.2 s.
+    assert len(starts) == 1 and starts[0].t_ns == 60_200 * MS
+    assert starts[0].initial_temp_K == pytest.approx(358.15)
+
+
+@pytest.mark.parametrize("reading_K", [450.0, 200.0, math.nan])
+def test_an_implausible_first_coolant_does_not_start_the_model(reading_K: float) -> None:
+    h = Harness(make_supervisor())
+    h.values["CoolantData"]["temp_coolant_engine_out_K"] = reading_K
+    h.run(3.0)
+    assert all(v.mode is ServiceMode.INIT for v in h.history)
+    assert "outside" in h.sup.start_waiting_for(h.t_ns)
+    h.values["CoolantData"]["temp_coolant_engine_out_K"] = 358.15
+    h.run(0.2)
+    start = next(v for v in h.history if v.start_model)
+    assert start.initial_temp_K == pytest.approx(358.15) and start.measurement_K is not None
+
+
+def test_a_stored_state_starts_without_the_sensor_after_the_window() -> None:
+    h = Harness(make_supervisor(), mute={"CoolantData"})
+    h.sup.unmeasured_start = True
     h.run(0.9)
     assert h.last.mode is ServiceMode.INIT
     h.run(0.3)
-    assert h.last.mode is ServiceMode.DEGRADED
-    assert h.last.faults & F.VEHICLE_DATA_TIMEOUT
-    assert h.last.inputs["vehicle_speed_m_s"] == 0.0  # no ram air: the conservative side
-    assert h.last.inputs["temp_ambient_K"] == pytest.approx(313.15)  # never seen: hot default
-    assert any(v.start_model for v in h.history)
+    start = next(v for v in h.history if v.start_model)
+    assert start.t_ns == 1100 * MS and start.measurement_K is None  # 1 s after the first tick
+
+
+def test_an_output_above_its_sigma_limit_is_degraded_alone(harness: Harness) -> None:
+    warm(harness)
+    limits = harness.sup.params.sigma_limits
+    harness.sigma = OutputSigma(0.5, limits.valve_bridge_K + 0.1, 0.5)
+    harness.run(0.2)
+    q = harness.last.qualifiers
+    assert harness.last.mode is ServiceMode.NORMAL  # the inputs are fine
+    assert (q.stagnant_coolant, q.valve_bridge, q.coolant_engine_out_model) == (
+        Qualifier.VALID,
+        Qualifier.DEGRADED,
+        Qualifier.VALID,
+    )
+    harness.sigma = None  # nothing known: nothing valid
+    harness.run(0.2)
+    assert harness.last.qualifiers == Qualifiers.all(Qualifier.DEGRADED)
+    harness.sigma = OutputSigma(math.nan, 0.5, 0.5)
+    harness.run(0.2)
+    assert harness.last.qualifiers.stagnant_coolant is Qualifier.DEGRADED
+    harness.sigma = OutputSigma(0.5, 0.5, 0.5)
+    harness.run(0.2)
+    assert harness.last.qualifiers == Qualifiers.all(Qualifier.VALID)
 
 
 def test_engine_data_timeout_falls_back_to_full_load_and_recovers(harness: Harness) -> None:
@@ -188,13 +252,14 @@ def test_an_engine_coasting_to_rest_after_a_stop_is_plausible(harness: Harness) 
     warm(harness)
     harness.values["EngineData"].update(engine_running=False, bmep_Pa=0.0)
     speed = 1400 * rpm
+    after = []
     while speed > 0.0:
         speed = max(0.0, speed - 240 * rpm)
         harness.values["EngineData"]["engine_speed_rad_s"] = speed
-        harness.run(0.02)
-    harness.run(3.0)
-    assert all(v.mode is ServiceMode.NORMAL for v in harness.history[-160:])
-    assert not any(v.faults for v in harness.history[-160:])
+        after += harness.run(0.02)
+    after += harness.run(3.0)
+    assert all(v.mode is ServiceMode.NORMAL for v in after)
+    assert not any(v.faults for v in after)
 
 
 def test_a_speed_that_stays_up_after_the_stop_is_still_implausible(harness: Harness) -> None:

@@ -100,11 +100,17 @@ class Observer:
         self.linearisations = 0
         self.reset()
 
-    def reset(self, keep_heat_bias: bool = False) -> None:
-        """Forget the covariance (after a re-initialisation): the state is uncertain again."""
+    def reset(self, keep_heat_bias: bool = False, std_K: FloatArray | None = None) -> None:
+        """Forget the covariance (after a re-initialisation): the state is uncertain again.
+
+        ``std_K``: the 1-sigma of each node's initial temperature when the caller knows it
+        (a start plan), else ``initial_std_K``.
+        """
         p = self.params
         diag = np.full(self._n, p.initial_std_K**2)
         diag[RADIATOR] = (2.0 * p.initial_std_K) ** 2  # the radiator is far from the sensor
+        if std_K is not None:
+            diag[:N_NODES] = np.square(np.asarray(std_K, dtype=np.float64))
         if p.estimate_heat_bias:
             diag[N_NODES] = 0.1**2
             if not keep_heat_bias:

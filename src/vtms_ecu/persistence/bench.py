@@ -1,8 +1,10 @@
 """`vtms-ecu bench persistence`: kill -9 at random moments, and the figures of the warm start.
 
 The kill part starts the real daemon (`vtms-ecu run` on python-can's `virtual` interface: no
-inputs arrive, so after the start-up window it runs on its substitutes, which heat the engine
-at the fallback operating point and keep the state moving) with a short save period, kills
+inputs arrive, so it starts from the lane's state file (the first one written here: an
+engine at 60 degC) unchecked after the start-up window and runs on its substitutes, which
+heat the engine at the fallback operating point and keep the state moving; without a file it
+would wait for a coolant value for ever) with a short save period, kills
 it with SIGKILL at a random moment and checks the state file it leaves: it must load (the
 daemon's own verdict: format, checksum, vehicle, date) and, when the daemon got as far as
 saving, must not be older than one save period at the moment of the kill. Every run starts
@@ -122,11 +124,20 @@ def _lane(
     env = dict(os.environ)
     src = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = src + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    from vtms_ecu.model.network import State
+    from vtms_ecu.persistence.fileformat import StoredState, encode
+    from vtms_ecu.persistence.store import write_atomic
+
     lane.mkdir(parents=True, exist_ok=True)
     path = lane / "state.json"
+    # The car has driven before: the lane starts from a file (see the module doc).
+    first = StoredState(
+        State.uniform(333.15), vehicle.id, vehicle.digest, time.time_ns(), 0, 293.15
+    )
+    write_atomic(path, encode(first))
     cmd = _daemon_command(path, channel, save_period_s)
     kills: list[Kill] = []
-    had_file = False  # the file may be missing only until the lane's first save
+    had_file = True
     for k in range(runs):
         started_ns = time.time_ns()
         proc = subprocess.Popen(

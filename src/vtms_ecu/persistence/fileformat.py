@@ -1,8 +1,8 @@
-"""The stored-state file, version 1: JSON, self-describing, checksummed; never pickle.
+"""The stored-state file, version 2: JSON, self-describing, checksummed; never pickle.
 
     {
       "format": "vtms_ecu.state",
-      "version": 1,
+      "version": 2,
       "sequence": 1234,                          # +1 per save of one service run and its successors
       "saved_wall_time_ns": 1765535280123456789, # UTC wall clock (time.time_ns) at the save
       "saved_utc": "2025-12-12T10:28:00.123456Z",# the same, for people (not read back)
@@ -11,9 +11,13 @@
       "thermostat": {"pellet_K": 358.2, "opening": 0.12},
       "fan_on": false,
       "temp_ambient_K": 293.15,                  # ambient at the save (the soak's first ambient)
+      "heat_bias": 0.04,                         # the observer's learned relative wall-heat error
       "supervision": {...},                      # opaque JSON object from the service
       "sha256": "<hex>"
     }
+
+Version 1 files (the same without ``heat_bias``) are read as a heat bias of 0; files are
+written as version 2.
 
 `sha256` is the SHA-256 of the canonical JSON of every other member (sorted keys, no
 whitespace, ASCII). Floats are written with Python's shortest round-trip repr, so a state
@@ -42,7 +46,11 @@ from vtms_ecu.model.network import State
 from vtms_ecu.model.params import NODES, SOLIDS
 
 FORMAT = "vtms_ecu.state"
-VERSION = 1
+VERSION = 2
+#: Versions this build reads (each older one as documented above).
+READABLE_VERSIONS = (1, 2)
+#: The observer bounds its heat bias to +-50 %; beyond +-100 % a file is not plausible.
+HEAT_BIAS_LIMIT = 1.0
 MAX_FILE_BYTES = 1 << 20  # a state file is ~1.5 kB; anything near this is not one
 # A clock may run a little ahead of the one that saved (NTP slew, a second controller): within
 # this, "saved in the future" counts as "saved now". Beyond it the file cannot be trusted.
@@ -87,6 +95,7 @@ class StoredState:
     sequence: int
     temp_ambient_K: float
     supervision: Mapping[str, Any] = field(default_factory=dict)
+    heat_bias: float = 0.0
 
     def age_s(self, now_wall_ns: int) -> float:
         return (now_wall_ns - self.saved_wall_time_ns) / 1e9
@@ -142,6 +151,7 @@ def encode(stored: StoredState) -> bytes:
         "fan_on": bool(s.fan_on),
         "temp_ambient_K": float(stored.temp_ambient_K),
         "supervision": dict(stored.supervision),
+        "heat_bias": float(stored.heat_bias),
     }
     body["sha256"] = hashlib.sha256(_canonical(body)).hexdigest()
     # Readable layout; the checksum does not depend on it.
@@ -219,9 +229,10 @@ def _header(doc: Mapping[str, Any]) -> None:
     if fmt != FORMAT:
         raise _RejectError(LoadStatus.WRONG_FORMAT, f"format {fmt!r}, expected {FORMAT!r}")
     version = doc.get("version")
-    if version != VERSION or isinstance(version, bool):
+    if version not in READABLE_VERSIONS or isinstance(version, bool):
+        readable = ", ".join(str(v) for v in READABLE_VERSIONS)
         raise _RejectError(
-            LoadStatus.WRONG_VERSION, f"version {version!r}, this build reads version {VERSION}"
+            LoadStatus.WRONG_VERSION, f"version {version!r}, this build reads versions {readable}"
         )
 
 
@@ -263,8 +274,9 @@ def _fields(doc: Mapping[str, Any]) -> StoredState:
         raise _RejectError(LoadStatus.CORRUPT, f"fan_on: expected true or false, got {fan_on!r}")
     ambient = _number(doc, "temp_ambient_K", "")
     supervision = _object(doc, "supervision")
+    bias = _number(doc, "heat_bias", "") if doc.get("version") != 1 else 0.0
     state = State.from_temps(np.array(temps), pellet, opening, fan_on)
-    return StoredState(state, vid, digest, saved_ns, seq, ambient, supervision)
+    return StoredState(state, vid, digest, saved_ns, seq, ambient, supervision, bias)
 
 
 def _identity(
@@ -321,6 +333,11 @@ def _plausible(stored: StoredState) -> None:
         raise _RejectError(
             LoadStatus.IMPLAUSIBLE, f"temp_ambient_K = {stored.temp_ambient_K!r} K is no ambient"
         )
+    if not abs(stored.heat_bias) <= HEAT_BIAS_LIMIT:
+        raise _RejectError(
+            LoadStatus.IMPLAUSIBLE,
+            f"heat_bias = {stored.heat_bias!r} outside +-{HEAT_BIAS_LIMIT:g}",
+        )
     if not 0.0 <= s.opening <= 1.0:
         raise _RejectError(
             LoadStatus.IMPLAUSIBLE, f"thermostat.opening = {s.opening!r} outside [0, 1]"
@@ -358,6 +375,7 @@ def _number(doc: Mapping[str, Any], key: str, where: str) -> float:
 __all__ = [
     "FORMAT",
     "FUTURE_TOLERANCE_S",
+    "READABLE_VERSIONS",
     "VERSION",
     "Decoded",
     "LoadStatus",

@@ -9,9 +9,9 @@ complete before the file on disk is one save period old: the file is never older
 save period while the loop keeps its deadlines. `close()` (the clean stop) writes the last
 snapshot itself and waits for it.
 
-`StartGate` turns a `StartPlan` and its `Convergence` into what the service publishes while
-the start is not complete: ServiceMode INIT and qualifier 3 after a cold start, the
-`RestoredStateUntrusted` fault and at least qualifier 1 after a re-initialisation.
+`plan` and `recheck` make the start decision (`warmstart`) with the loaded file and log it in
+one line. What is published meanwhile is the supervision's: each output Degraded until its
+sigma, seeded by the plan, is within its limit.
 """
 
 from __future__ import annotations
@@ -24,20 +24,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from vtms_ecu.canio.faults import FaultFlag, Qualifier, ServiceMode
 from vtms_ecu.model.cooldown import CoolDown
 from vtms_ecu.model.network import Inputs, Model, State
 from vtms_ecu.persistence.fileformat import StoredState, encode
 from vtms_ecu.persistence.store import LoadOutcome, load_for_start, write_atomic
-from vtms_ecu.persistence.warmstart import (
-    Convergence,
-    StartKind,
-    StartParams,
-    StartPlan,
-    plan_start,
-)
+from vtms_ecu.persistence.warmstart import StartKind, StartParams, StartPlan, plan_start, recheck
 
-__all__ = ["DEFAULT_SAVE_PERIOD_S", "StartGate", "StatePersistence"]
+__all__ = ["DEFAULT_SAVE_PERIOD_S", "StatePersistence"]
 
 DEFAULT_SAVE_PERIOD_S = 10.0
 _log = logging.getLogger(__name__)
@@ -106,16 +99,46 @@ class StatePersistence:
             self._sequence = stored.sequence
         return self.outcome
 
+    @property
+    def has_stored_state(self) -> bool:
+        """The loaded file holds a usable state."""
+        return self.outcome is not None and self.outcome.decoded.status.usable
+
     def plan(
-        self, now_wall_ns: int, temp_coolant_K: float | None, temp_ambient_K: float | None
+        self,
+        now_wall_ns: int,
+        temp_coolant_K: float | None,
+        temp_ambient_K: float | None,
+        running: Inputs | None = None,
     ) -> StartPlan:
         """The start decision with the first measurements (after `load`)."""
         decoded = self.outcome.decoded if self.outcome is not None else None
         plan = plan_start(
-            self.cooldown, decoded, now_wall_ns, temp_coolant_K, temp_ambient_K, self.params
+            self.cooldown,
+            decoded,
+            now_wall_ns,
+            temp_coolant_K,
+            temp_ambient_K,
+            self.params,
+            running,
         )
         (_log.info if plan.kind is StartKind.WARM else _log.warning)(plan.log_line())
         return plan
+
+    def recheck(
+        self,
+        plan: StartPlan,
+        state: State,
+        temp_coolant_K: float,
+        temp_ambient_K: float | None,
+        running: Inputs | None = None,
+    ) -> StartPlan:
+        """An unchecked start against its first plausible coolant value; logged in one line."""
+        new = recheck(
+            self.cooldown, plan, state, temp_coolant_K, temp_ambient_K, self.params, running
+        )
+        (_log.info if new.kind is StartKind.WARM else _log.warning)(new.log_line())
+        return new
 
     # -- saving ----------------------------------------------------------------------------
 
@@ -133,6 +156,7 @@ class StatePersistence:
         temp_ambient_K: float,
         now_wall_ns: int,
         supervision: Mapping[str, Any] | None = None,
+        heat_bias: float = 0.0,
     ) -> bytes:
         self._sequence += 1
         return encode(
@@ -144,6 +168,7 @@ class StatePersistence:
                 self._sequence,
                 temp_ambient_K,
                 dict(supervision or {}),
+                heat_bias,
             )
         )
 
@@ -154,6 +179,7 @@ class StatePersistence:
         state: State,
         temp_ambient_K: float,
         supervision: Mapping[str, Any] | None = None,
+        heat_bias: float = 0.0,
     ) -> bool:
         """Call every loop tick; saves when one is due (`due`). True if it queued a save."""
         due = self.due(t_mono_ns)
@@ -163,7 +189,7 @@ class StatePersistence:
         # The period runs from this snapshot: the file must be replaced before it is that old.
         self._next_save_ns = t_mono_ns + self.period_ns
         try:
-            data = self.snapshot(state, temp_ambient_K, now_wall_ns, supervision)
+            data = self.snapshot(state, temp_ambient_K, now_wall_ns, supervision, heat_bias)
         except (ValueError, TypeError) as exc:  # a non-finite state is never stored
             self._failed(now_wall_ns, f"state not saved ({exc})")
             return False
@@ -183,12 +209,13 @@ class StatePersistence:
         state: State | None = None,
         temp_ambient_K: float | None = None,
         supervision: Mapping[str, Any] | None = None,
+        heat_bias: float = 0.0,
     ) -> None:
         """Clean stop: stop the writer, then write the final snapshot (if given) and wait."""
         final = None
         if state is not None and temp_ambient_K is not None and now_wall_ns is not None:
             try:
-                final = self.snapshot(state, temp_ambient_K, now_wall_ns, supervision)
+                final = self.snapshot(state, temp_ambient_K, now_wall_ns, supervision, heat_bias)
             except (ValueError, TypeError) as exc:
                 self._failed(now_wall_ns, f"final state not saved ({exc})")
         if self._thread is not None:
@@ -238,46 +265,3 @@ class StatePersistence:
             _log.warning(
                 "state file %s: %s (%d failures)", self.path, message, self.counters.failures
             )
-
-
-class StartGate:
-    """What the service publishes until the start is complete (see the module doc)."""
-
-    def __init__(self, model: Model, plan: StartPlan, params: StartParams | None = None) -> None:
-        self.plan = plan
-        self.convergence = Convergence(model, plan, params)
-        self._logged = self.convergence.done
-
-    @property
-    def complete(self) -> bool:
-        return self.plan.kind is StartKind.WARM or self.convergence.done
-
-    def step(self, before: State, after: State, inputs: Inputs, dt_s: float) -> None:
-        if self.complete:
-            return
-        self.convergence.step(before, inputs, dt_s)
-        if self.convergence.done and not self._logged:
-            self._logged = True
-            _log.info("start (%s) complete: the initial state is forgotten", self.plan.kind.value)
-
-    @property
-    def fault(self) -> FaultFlag:
-        if not self.complete and self.plan.untrusted:
-            return FaultFlag.RESTORED_STATE_UNTRUSTED
-        return FaultFlag(0)
-
-    @property
-    def mode(self) -> ServiceMode | None:
-        """The mode forced while incomplete (None: supervision decides)."""
-        if self.complete:
-            return None
-        return ServiceMode.INIT if self.plan.kind is StartKind.COLD else ServiceMode.DEGRADED
-
-    @property
-    def min_qualifier(self) -> Qualifier:
-        """No published temperature is better than this while the start is incomplete."""
-        if self.complete:
-            return Qualifier.VALID
-        if self.plan.kind is StartKind.COLD:
-            return Qualifier.NOT_AVAILABLE
-        return Qualifier.DEGRADED

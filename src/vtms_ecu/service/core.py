@@ -11,9 +11,15 @@ model inputs with substitutes), one model step over the time since the previous 
 outputs ``VirtualTemps``/``VirtualTempStatus`` when their DBC cycle time is due
 (:mod:`vtms_ecu.service.outputs`).
 
-Before the supervision leaves INIT the model does not run: the frames carry the cold-start
-temperature estimate with qualifier NotAvailable. A model state that is not finite or leaves
-its bounds is re-initialised (and reported to the supervisor: ModelStateInvalid, fallback).
+Before the supervision leaves INIT the model does not run: the frames carry the latest
+measured coolant (else ambient) temperature with qualifier NotAvailable; the start waits for a
+plausible coolant value and logs once, per cause, what it waits for. The start plan
+(:mod:`vtms_ecu.persistence.warmstart`; with a state file from the start hook) gives the
+initial state and the 1-sigma of each node, which seeds the observer's covariance; each
+output's sigma after every step goes to the supervision, which publishes it Degraded until it
+is within its limit (:mod:`vtms_ecu.supervision.convergence`). A model state that is not
+finite or leaves its bounds is re-initialised (and reported to the supervisor:
+ModelStateInvalid, fallback).
 """
 
 from __future__ import annotations
@@ -32,9 +38,12 @@ from vtms_ecu.canio.faults import FaultFlag, Qualifier, ServiceMode
 from vtms_ecu.canio.units import K_to_degc
 from vtms_ecu.config import ServiceConfig
 from vtms_ecu.errors import ConfigError
+from vtms_ecu.model.cooldown import CoolDown
 from vtms_ecu.model.network import Inputs, Model, State
 from vtms_ecu.model.observer import Observer, hot_state, reinitialise
-from vtms_ecu.model.params import ENGINE_OUTLET, N_NODES
+from vtms_ecu.model.params import ENGINE_OUTLET, HEAD_JACKET, N_NODES, VALVE_BRIDGE
+from vtms_ecu.persistence.warmstart import StartKind, StartParams, StartPlan, plan_start
+from vtms_ecu.supervision.convergence import OutputConvergence, OutputSigma
 from vtms_ecu.supervision.model_monitor import ModelCheck
 from vtms_ecu.supervision.supervisor import (
     Qualifiers,
@@ -47,7 +56,7 @@ from vtms_ecu.vehicle import Vehicle, load_vehicle
 from .inputs import RECEIVE_COUNTERS, Receiver, si_limits
 from .logfmt import RateLimiter
 from .outputs import OUTPUT_NODES, OutputFrames
-from .status import CoreSnapshot, CoreStatus, StartHook
+from .status import CoreSnapshot, CoreStatus, StartHook, measured_ambient, running_inputs
 
 __all__ = [
     "OUTPUT_NODES",
@@ -133,6 +142,11 @@ class ServiceCore:
         self._verdict: TickVerdict | None = None
         self._temps_K: dict[str, float] = {}
         self._start_hook: StartHook | None = None
+        self._restored_bias = 0.0
+        self._cooldown: CoolDown | None = None
+        self._start_kind: StartKind | None = None
+        self._sigma: OutputSigma | None = None
+        self._waiting_for = ""
 
     @classmethod
     def from_config(cls, config: ServiceConfig) -> ServiceCore:
@@ -173,16 +187,27 @@ class ServiceCore:
         if deadline_missed:
             self._count["tick.deadline_missed"] += 1
         self._lag_ns = max(int(lag_ns), 0)
-        verdict = self._supervisor.on_tick(t_ns, deadline_missed)
+        sup = self._supervisor
+        if self._state is None:
+            hook = self._start_hook
+            sup.unmeasured_start = self._restored is not None or (
+                hook is not None and hook.has_stored_state
+            )
+        verdict = sup.on_tick(t_ns, deadline_missed)
         for name in verdict.timed_out:
             self._decoder.reset(name)
         if verdict.start_model and self._state is None:
             self._start_model(verdict, t_ns)
+            verdict = sup.on_start(t_ns)
         elif self._state is not None and last is not None and t_ns > last:
+            if self._start_kind is StartKind.UNCHECKED and verdict.measurement_K is not None:
+                self._recheck(verdict, t_ns)
             verdict = self._step((t_ns - last) / _NS, verdict, t_ns)
+        elif self._state is None:
+            self._log_waiting(t_ns)
         self._last_tick_ns = t_ns
         if self._start_hook is not None:
-            verdict = self._start_hook.adjust(verdict)
+            self._start_hook.on_verdict(verdict)
         self._verdict = verdict
         self._temps_K = self._outputs.published_temps(self._state, verdict)
         frames = self._outputs.due(
@@ -217,15 +242,69 @@ class ServiceCore:
     def _start_model(self, verdict: TickVerdict, t_ns: int) -> None:
         self._count["model.start"] += 1
         restored, self._restored = self._restored, None
-        if restored is None and self._start_hook is not None:
-            restored = self._start_hook.initial_state(verdict, t_ns)
-        self._state = restored if restored is not None else State.uniform(verdict.initial_temp_K)
-        self._observer.reset()
+        if restored is not None:
+            tol = StartParams().sensor_tolerance_K
+            plan = StartPlan(
+                StartKind.WARM, restored, "restored", (tol,) * N_NODES,
+                heat_bias=self._restored_bias,
+            )  # fmt: skip
+        elif self._start_hook is not None:
+            plan = self._start_hook.initial_state(verdict, t_ns)
+        else:
+            if self._cooldown is None:
+                self._cooldown = CoolDown(self._model)
+            plan = plan_start(
+                self._cooldown,
+                None,
+                0,
+                verdict.measurement_K,
+                measured_ambient(verdict),
+                running=running_inputs(verdict),
+            )
+            _log.info(plan.log_line())
+        self._apply_plan(plan, keep_heat_bias=False)
         _log.info(
-            "model_started restored=%s initial_degC=%.1f",
-            restored is not None,
-            K_to_degc(float(self._state.temps_K[ENGINE_OUTLET])),
+            "model_started kind=%s initial_degC=%.1f",
+            plan.kind.value,
+            K_to_degc(float(plan.state.temps_K[ENGINE_OUTLET])),
         )
+
+    def _apply_plan(self, plan: StartPlan, keep_heat_bias: bool) -> None:
+        self._state = plan.state
+        self._start_kind = plan.kind
+        self._forget_sigma()
+        self._observer.reset(keep_heat_bias=keep_heat_bias, std_K=np.array(plan.std_K))
+        if not keep_heat_bias:
+            self._observer.theta = plan.heat_bias
+
+    def _forget_sigma(self) -> None:
+        """A new or re-initialised state: nothing has converged until the next step says so."""
+        self._sigma = None
+        self._supervisor.report_sigma(None)
+
+    def _recheck(self, verdict: TickVerdict, t_ns: int) -> None:
+        """The first plausible coolant value after an unchecked start (the hook decides)."""
+        assert self._start_hook is not None and self._state is not None
+        plan = self._start_hook.recheck(self._state, verdict, t_ns)
+        if plan.kind is StartKind.WARM:
+            self._start_kind = plan.kind  # confirmed: state and covariance kept
+        else:
+            self._count["model.reinit"] += 1
+            self._apply_plan(plan, keep_heat_bias=True)
+
+    def _log_waiting(self, t_ns: int) -> None:
+        """One log line per cause the start waits for (not one per tick)."""
+        why = self._supervisor.start_waiting_for(t_ns)
+        if why == self._waiting_for:
+            return
+        self._waiting_for = why
+        rejected = {
+            status.value: n
+            for (message, status), n in self._decoder.counters.items()
+            if message == "CoolantData" and not status.usable and n
+        }
+        detail = "".join(f", {k} {n}" for k, n in sorted(rejected.items()))
+        _log.warning("start waiting for %s%s", why, detail)
 
     def _step(self, dt_s: float, verdict: TickVerdict, t_ns: int) -> TickVerdict:
         """Model step (corrected by the observer while the sensor is plausible), then the
@@ -252,6 +331,11 @@ class ServiceCore:
         ):
             self._reinit(verdict, t_ns, "state not finite or out of bounds")
             return self._supervisor.on_model(t_ns, _INVALID)
+        std = self._observer.std_K
+        self._sigma = OutputSigma(
+            float(std[HEAD_JACKET]), float(std[VALVE_BRIDGE]), float(std[ENGINE_OUTLET])
+        )
+        self._supervisor.report_sigma(self._sigma)
         final = self._supervisor.on_model(
             t_ns,
             ModelCheck.from_step(
@@ -274,8 +358,7 @@ class ServiceCore:
             else:
                 state = reinitialise(state, final.reinit_K)
             self._observer.reset(keep_heat_bias=not final.reinit_from_scratch)
-        if self._start_hook is not None:
-            self._start_hook.after_step(self._state, state, inputs, dt_s)  # type: ignore[arg-type]
+            self._forget_sigma()
         self._state = state
         return final
 
@@ -284,6 +367,7 @@ class ServiceCore:
         self._supervisor.report_model_invalid(t_ns)
         self._state = self._hot_state(verdict.initial_temp_K, Inputs(**verdict.inputs))  # type: ignore[arg-type]
         self._observer.reset()
+        self._forget_sigma()
         self._limiter.log(logging.ERROR, "model_reinit", t_ns, "model_reinit", reason=reason)
 
     def _hot_state(self, temp_K: float, inputs: Inputs) -> State:
@@ -300,9 +384,8 @@ class ServiceCore:
 
     # ------------------------------------------------------------------ hooks
     def set_start_hook(self, hook: StartHook | None) -> None:
-        """Let persistence choose the initial state when INIT ends, follow each model step and
-        hold back the published mode, qualifiers and faults until that start is complete
-        (:class:`vtms_ecu.service.persist.CorePersistence`)."""
+        """Let persistence plan the start when INIT ends, re-check an unchecked start and see
+        every published verdict (:class:`vtms_ecu.service.persist.CorePersistence`)."""
         self._start_hook = hook
 
     def set_fault(self, flag: FaultFlag, active: bool = True) -> None:
@@ -332,6 +415,7 @@ class ServiceCore:
             vehicle_id=self.vehicle.id,
             vehicle_digest=self.vehicle.digest,
             model_state=self._state,
+            heat_bias=self._observer.theta,
         )
 
     def restore(self, snapshot: CoreSnapshot | State) -> None:
@@ -344,19 +428,38 @@ class ServiceCore:
         state = snapshot.model_state if isinstance(snapshot, CoreSnapshot) else snapshot
         if state is None:
             return
+        bias = snapshot.heat_bias if isinstance(snapshot, CoreSnapshot) else 0.0
         temps = np.asarray(state.temps_K, dtype=np.float64)
         if temps.shape != (N_NODES,) or not np.all(np.isfinite(temps)):
             raise ValueError(f"a model state has {N_NODES} finite node temperatures")
         if self._state is None:
             self._restored = state
+            self._restored_bias = bias
         else:
             self._state = state
             self._observer.reset()
+            self._observer.theta = bias
+            self._forget_sigma()
 
     # ------------------------------------------------------------------ readers
     @property
     def model_state(self) -> State | None:
         return self._state
+
+    @property
+    def converged(self) -> OutputConvergence:
+        """Per output: its sigma is within its limit (the supervision's latest verdict)."""
+        return self._supervisor.converged
+
+    @property
+    def output_sigma(self) -> OutputSigma | None:
+        """Each qualified output's 1-sigma after the latest step [K] (None: not known)."""
+        return self._sigma
+
+    @property
+    def heat_bias(self) -> float:
+        """The observer's learned relative wall-heat error."""
+        return self._observer.theta
 
     @property
     def mode(self) -> ServiceMode:
@@ -368,6 +471,16 @@ class ServiceCore:
         for (message, status), n in self._decoder.counters.items():
             result[f"rx.{message}.{status.value}"] = n
         return result
+
+    def _sigma_by_name(self) -> dict[str, float]:
+        sigma = self._sigma
+        if sigma is None:
+            return {}
+        return {
+            "temp_stagnant_coolant_K": sigma.stagnant_coolant,
+            "temp_valve_bridge_K": sigma.valve_bridge,
+            "temp_coolant_engine_out_model_K": sigma.coolant_engine_out_model,
+        }
 
     def status(self) -> CoreStatus:
         v = self._verdict
@@ -383,6 +496,7 @@ class ServiceCore:
             inputs=MappingProxyType(dict(v.inputs)) if v is not None else MappingProxyType({}),
             substituted=v.substituted if v is not None else (),
             counters=MappingProxyType(self.counters()),
+            sigma_K=MappingProxyType(self._sigma_by_name()),
             input_age_ns=MappingProxyType(
                 {
                     name: None

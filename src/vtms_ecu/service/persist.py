@@ -1,47 +1,40 @@
-"""Persistence wired into the service core: warm start at INIT's end, periodic saves, stop.
+"""Persistence wired into the service core: the start plan, periodic saves, the clean stop.
 
     persist = CorePersistence(core, path, save_period_s=10.0)   # wall clock: time.time_ns
     persist.load()                       # before the loop: reads (or sets aside) the file
     ... per tick: frames = core.tick(t_ns); persist.after_tick(t_ns)
     persist.close()                      # clean stop: the final state, written and synced
 
-The core calls back (:meth:`ServiceCore.set_start_hook`): when the supervision ends INIT (every
-input seen once), `initial_state` makes the start decision with the first measured coolant and
-ambient temperatures (`vtms_ecu.persistence.warmstart`); every model step goes to the start
-gate's convergence; `adjust` holds the published mode, qualifiers and faults back until the
-start is complete (cold: ServiceMode INIT, qualifier 3; re-initialised or unchecked:
-RestoredStateUntrusted, at least DEGRADED and qualifier 1). The wall clock is only used for
-the age of the file; ticks run on the loop's monotonic time.
+The core calls back (:meth:`ServiceCore.set_start_hook`): when the supervision ends INIT (a
+plausible coolant value, or the file alone when the sensor stays out), `initial_state` makes
+the start decision (`vtms_ecu.persistence.warmstart`) with the measured coolant, ambient and
+operating point; a late coolant value re-checks an unchecked start (`recheck`). An untrusted
+start (re-initialised, unchecked, or a file set aside) is reported to the supervision
+(`RestoredStateUntrusted`, DEGRADED) until every output has converged. The published mode and
+qualifiers are the supervision's, never changed here. The wall clock is only used for the age
+of the file; ticks run on the loop's monotonic time.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from vtms_ecu.canio.faults import ServiceMode
-from vtms_ecu.model.network import Inputs, Model, State
-from vtms_ecu.persistence.runtime import DEFAULT_SAVE_PERIOD_S, StartGate, StatePersistence
+from vtms_ecu.model.network import Model, State
+from vtms_ecu.persistence.runtime import DEFAULT_SAVE_PERIOD_S, StatePersistence
 from vtms_ecu.persistence.store import LoadOutcome, check_state_path
 from vtms_ecu.persistence.warmstart import StartParams, StartPlan
 from vtms_ecu.service.core import ServiceCore
-from vtms_ecu.supervision.supervisor import Qualifiers, TickVerdict
+from vtms_ecu.service.status import measured_ambient, running_inputs
+from vtms_ecu.supervision.supervisor import TickVerdict
 
 if TYPE_CHECKING:
     from vtms_ecu.config import ServiceConfig
     from vtms_ecu.service.daemon import Daemon
 
 __all__ = ["CorePersistence", "attach"]
-
-_SEVERITY = {
-    ServiceMode.INIT: 3,
-    ServiceMode.FALLBACK: 2,
-    ServiceMode.DEGRADED: 1,
-    ServiceMode.NORMAL: 0,
-}
 
 
 class CorePersistence:
@@ -69,7 +62,7 @@ class CorePersistence:
             background=background,
         )
         self.plan: StartPlan | None = None
-        self.gate: StartGate | None = None
+        self.untrusted = False  # RestoredStateUntrusted reported and not yet cleared
         self._ambient_K: float | None = None
         core.set_start_hook(self)
 
@@ -85,7 +78,12 @@ class CorePersistence:
             return False
         snap = self.core.snapshot()
         return self.store.tick(
-            t_ns, self.wall_ns(), state, self._ambient_K, dict(snap.supervision or {})
+            t_ns,
+            self.wall_ns(),
+            state,
+            self._ambient_K,
+            dict(snap.supervision or {}),
+            snap.heat_bias,
         )
 
     def close(self) -> None:
@@ -95,64 +93,56 @@ class CorePersistence:
             self.store.close()
             return
         snap = self.core.snapshot()
-        self.store.close(self.wall_ns(), state, self._ambient_K, dict(snap.supervision or {}))
+        self.store.close(
+            self.wall_ns(), state, self._ambient_K, dict(snap.supervision or {}), snap.heat_bias
+        )
 
     # -- the core's hook -------------------------------------------------------------------
 
-    def initial_state(self, verdict: TickVerdict, t_ns: int) -> State | None:
-        coolant = _number(verdict.measurement_K)  # the plausible coolant sensor value, if any
-        self.plan = self.store.plan(self.wall_ns(), coolant, _measured_ambient(verdict))
-        self.gate = StartGate(self.store.model, self.plan, self.store.params)
-        # The supervision holds its own mode for an untrusted state; the gate's hold-back in
-        # `adjust` applies in any case.
-        self.core.report_restored(not self.plan.untrusted or self.gate.complete, t_ns)
-        return self.plan.state
+    @property
+    def has_stored_state(self) -> bool:
+        return self.store.has_stored_state
 
-    def after_step(self, before: State, after: State, inputs: Inputs, dt_s: float) -> None:
-        gate = self.gate
-        if gate is not None and not gate.complete:
-            gate.step(before, after, inputs, dt_s)
-            if gate.complete and self.plan is not None and self.plan.untrusted:
-                self.core.report_restored(True, None)
+    def initial_state(self, verdict: TickVerdict, t_ns: int) -> StartPlan:
+        plan = self.store.plan(
+            self.wall_ns(),
+            verdict.measurement_K,  # the plausible coolant sensor value, if any
+            measured_ambient(verdict),
+            running_inputs(verdict),
+        )
+        self._set_plan(plan, t_ns)
+        return plan
 
-    def adjust(self, verdict: TickVerdict) -> TickVerdict:
+    def recheck(self, state: State, verdict: TickVerdict, t_ns: int) -> StartPlan:
+        assert self.plan is not None and verdict.measurement_K is not None
+        plan = self.store.recheck(
+            self.plan,
+            state,
+            verdict.measurement_K,
+            measured_ambient(verdict),
+            running_inputs(verdict),
+        )
+        self._set_plan(plan, t_ns)
+        return plan
+
+    def _set_plan(self, plan: StartPlan, t_ns: int) -> None:
+        self.plan = plan
+        self.untrusted = plan.untrusted
+        self.core.report_restored(not plan.untrusted, t_ns)
+
+    def on_verdict(self, verdict: TickVerdict) -> None:
         # The ambient stored with the state: the last measured one; a substitute only while
         # none was ever measured (the cool-down after key-off relaxes toward it).
-        measured = _measured_ambient(verdict)
+        measured = measured_ambient(verdict)
         if measured is not None:
             self._ambient_K = measured
         elif self._ambient_K is None:
-            self._ambient_K = _number(verdict.inputs.get("temp_ambient_K"))
-        gate = self.gate
-        if gate is None or gate.complete:
-            return verdict
-        forced = gate.mode
-        mode = verdict.mode
-        if forced is not None and _SEVERITY[forced] > _SEVERITY[mode]:
-            mode = forced
-        floor = gate.min_qualifier
-        q = verdict.qualifiers
-        qualifiers = Qualifiers(
-            max(q.stagnant_coolant, floor),
-            max(q.valve_bridge, floor),
-            max(q.coolant_engine_out_model, floor),
-        )
-        return dataclasses.replace(
-            verdict, mode=mode, qualifiers=qualifiers, faults=verdict.faults | gate.fault
-        )
-
-
-def _measured_ambient(verdict: TickVerdict) -> float | None:
-    """The ambient input unless it is a substitute (a held or conservative value)."""
-    if "temp_ambient_K" in verdict.substituted:
-        return None
-    return _number(verdict.inputs.get("temp_ambient_K"))
-
-
-def _number(x: object) -> float | None:
-    if isinstance(x, int | float) and not isinstance(x, bool):
-        return float(x)
-    return None
+            ambient = verdict.inputs.get("temp_ambient_K")
+            if isinstance(ambient, float):
+                self._ambient_K = ambient
+        if self.untrusted and self.core.model_state is not None and self.core.converged.all:
+            self.untrusted = False
+            self.core.report_restored(True, verdict.t_ns)
 
 
 def attach(daemon: Daemon, config: ServiceConfig) -> CorePersistence | None:

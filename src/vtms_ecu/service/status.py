@@ -14,19 +14,49 @@ from typing import Protocol
 
 from vtms_ecu.canio.faults import FaultFlag, ServiceMode
 from vtms_ecu.model.network import Inputs, State
+from vtms_ecu.persistence.warmstart import StartPlan
 from vtms_ecu.supervision.supervisor import Qualifiers, TickVerdict
 
-__all__ = ["CoreSnapshot", "CoreStatus", "StartHook"]
+__all__ = ["CoreSnapshot", "CoreStatus", "StartHook", "measured_ambient", "running_inputs"]
 
 
 class StartHook(Protocol):
-    """See :meth:`~vtms_ecu.service.core.ServiceCore.set_start_hook`."""
+    """See :meth:`~vtms_ecu.service.core.ServiceCore.set_start_hook`.
 
-    def initial_state(self, verdict: TickVerdict, t_ns: int) -> State | None: ...
+    ``has_stored_state``: a usable stored state exists (the start need not wait for the
+    coolant sensor). ``initial_state`` plans the start at the tick INIT ends; ``recheck``
+    judges an unchecked start at the first plausible coolant value; ``on_verdict`` sees every
+    published verdict (it cannot change it: what is published is what supervision says).
+    """
 
-    def after_step(self, before: State, after: State, inputs: Inputs, dt_s: float) -> None: ...
+    @property
+    def has_stored_state(self) -> bool: ...
 
-    def adjust(self, verdict: TickVerdict) -> TickVerdict: ...
+    def initial_state(self, verdict: TickVerdict, t_ns: int) -> StartPlan: ...
+
+    def recheck(self, state: State, verdict: TickVerdict, t_ns: int) -> StartPlan: ...
+
+    def on_verdict(self, verdict: TickVerdict) -> None: ...
+
+
+def measured_ambient(verdict: TickVerdict) -> float | None:
+    """The ambient input unless it is a substitute (a held or conservative value)."""
+    if "temp_ambient_K" in verdict.substituted:
+        return None
+    return _number(verdict.inputs.get("temp_ambient_K"))
+
+
+def running_inputs(verdict: TickVerdict) -> Inputs | None:
+    """The model inputs of this tick when the engine runs (substitutes included), else None."""
+    if not verdict.inputs.get("engine_running"):
+        return None
+    return Inputs(**verdict.inputs)  # type: ignore[arg-type]
+
+
+def _number(x: object) -> float | None:
+    if isinstance(x, int | float) and not isinstance(x, bool):
+        return float(x)
+    return None
 
 
 @dataclass(frozen=True)
@@ -42,6 +72,7 @@ class CoreSnapshot:
     vehicle_digest: str
     model_state: State | None
     supervision: Mapping[str, object] | None = None
+    heat_bias: float = 0.0  # the observer's learned relative wall-heat error
 
 
 @dataclass(frozen=True)
@@ -65,3 +96,5 @@ class CoreStatus:
     counters: Mapping[str, int]
     #: Age of the last used frame of each input message at the latest tick [ns]; None: never.
     input_age_ns: Mapping[str, int | None] = field(default_factory=dict)
+    #: 1-sigma of each qualified output by SI name [K]; empty while not known.
+    sigma_K: Mapping[str, float] = field(default_factory=dict)

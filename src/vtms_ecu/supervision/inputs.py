@@ -13,6 +13,7 @@ from typing import TypeGuard
 
 from vtms_ecu.canio.faults import FaultFlag
 from vtms_ecu.supervision.checks import Debounce, RateLimit
+from vtms_ecu.supervision.convergence import SigmaLimits
 from vtms_ecu.supervision.model_monitor import ModelMonitorParams
 
 __all__ = [
@@ -129,6 +130,11 @@ class SupervisionParams:
     frozen_sensor_span_K: float = 0.5
     frozen_model_span_K: float = 10.0
     model: ModelMonitorParams = field(default_factory=ModelMonitorParams)
+    # Once a plausible coolant temperature is there, the start waits this long for the other
+    # inputs (five cycles of the 100 ms messages) before it takes their substitutes.
+    start_inputs_wait_s: float = 0.5
+    # The largest sigma of each output published Valid.
+    sigma_limits: SigmaLimits = field(default_factory=SigmaLimits)
 
 
 class CombinationCheck:

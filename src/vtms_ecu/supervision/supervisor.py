@@ -31,13 +31,23 @@ Rules (the fallback table in the README lists them with their detection times):
   for ``ambient_hold_s``, then ``conservative_ambient_K``; pump and fan -> not commanded / off.
 * **model** (:mod:`~vtms_ecu.supervision.model_monitor`): an invalid state or energy balance
   and the rationality of the engine-out coolant against the sensor; both re-initialise.
-* **mode**: INIT until every input message was usable once (or the start-up window, the longest
-  timeout, has passed); FALLBACK while engine data are unusable or the model state was invalid;
-  DEGRADED while anything else is faulty or substituted, and for ``fallback_recovery_s`` after
-  a FALLBACK; NORMAL otherwise. A worse mode applies at once; the published mode is the worst
-  target of the last ``recovery_s`` (hysteresis). Qualifiers follow the mode (INIT 3, NORMAL 0,
-  DEGRADED 1, FALLBACK 2); while the sensor is not plausible ``CoolantTempEngineOutModel`` is
-  its substitute (qualifier 2).
+* **start**: INIT until the model can start from something measured: a plausible coolant
+  temperature (never an assumed one) in two consecutive usable frames (a frozen sender repeats
+  one), then at once if every other input was usable once and nothing is wrong, else
+  ``start_inputs_wait_s`` later with substitutes. With a stored state to
+  start from (:attr:`Supervisor.unmeasured_start`) the start does not wait for the coolant
+  sensor longer than the start-up window (the longest timeout): an unchecked start, on
+  substitutes for whatever else is missing.
+  :meth:`Supervisor.start_waiting_for` says what the start waits for.
+* **convergence** (:mod:`~vtms_ecu.supervision.convergence`): an output whose sigma (given to
+  :meth:`Supervisor.report_sigma`) is above its limit is published Degraded at best.
+* **mode**: INIT until the start; FALLBACK while engine data are unusable or the model state
+  was invalid; DEGRADED while anything else is faulty or substituted, and for
+  ``fallback_recovery_s`` after a FALLBACK; NORMAL otherwise. A worse mode applies at once;
+  the published mode is the worst target of the last ``recovery_s`` (hysteresis). Qualifiers
+  follow the mode (INIT 3, NORMAL 0, DEGRADED 1, FALLBACK 2), each output at least 1 while it
+  has not converged; while the sensor is not plausible ``CoolantTempEngineOutModel`` is its
+  substitute (qualifier 2).
 """
 
 from __future__ import annotations
@@ -48,6 +58,7 @@ from dataclasses import dataclass, field, replace
 
 from vtms_ecu.canio.faults import E2E_FAULT, TIMEOUT_FAULT, FaultFlag, Qualifier, ServiceMode
 from vtms_ecu.supervision.checks import FrozenCheck, Hold, RateCheck
+from vtms_ecu.supervision.convergence import OutputConvergence, OutputSigma
 from vtms_ecu.supervision.diagnostics import FaultStatistics
 from vtms_ecu.supervision.inputs import (
     AMBIENT_FAULTS,
@@ -109,6 +120,7 @@ class _Message:
     debounce: int = 0
     e2e_fault: bool = False
     timed_out: bool = False
+    run: int = 0  # consecutive usable frames, counted up to 2 (the first one is unconfirmed)
 
 
 @dataclass
@@ -120,6 +132,7 @@ class _Signal:
     value: SiValue = None
     good_ns: int | None = None
     implausible: bool = False
+    seen: SiValue = None  # the latest value received, used or not
 
     def faulty(self, t_ns: int) -> bool:
         return self.implausible or (self.rate_hold is not None and self.rate_hold.active(t_ns))
@@ -155,6 +168,10 @@ class Supervisor:
     _prev_out_K: float | None = field(init=False, default=None)
     _model_path_K: float = field(init=False, default=0.0)
     _last: TickVerdict | None = field(init=False, default=None)
+    _first_coolant_ns: int | None = field(init=False, default=None)
+    _converged: OutputConvergence = field(init=False)
+    #: A stored state exists to start from without a coolant measurement (set by the service).
+    unmeasured_start: bool = field(init=False, default=False)
 
     def __post_init__(self) -> None:
         p = self.params
@@ -185,6 +202,7 @@ class Supervisor:
         )
         self._combination = CombinationCheck(p)
         self._monitor = ModelMonitor(p.model)
+        self._converged = p.sigma_limits.converged(None)
 
     @property
     def startup_window_ns(self) -> int:
@@ -199,10 +217,12 @@ class Supervisor:
         if m is None:
             return FrameVerdict(message, False)
         if not usable:
+            m.run = 0
             m.debounce = min(m.debounce + 1, self.params.e2e_fault_after)
             if m.debounce >= self.params.e2e_fault_after:
                 m.e2e_fault = True
             return FrameVerdict(message, False)
+        m.run = min(m.run + 1, 2)
         m.debounce = max(m.debounce - 1, 0)
         if m.debounce == 0:
             m.e2e_fault = False
@@ -214,6 +234,7 @@ class Supervisor:
                 continue
             s = self._signals[name]
             value = values[name]
+            s.seen = value
             if is_number(value) and not s.lo <= value <= s.hi:  # NaN is out of range too
                 s.implausible = True
                 rejected.append(name)
@@ -300,13 +321,10 @@ class Supervisor:
             faults |= FaultFlag.MODEL_DIVERGENCE.value
 
         inputs, substituted = self._inputs(t_ns, faults)
-        start_model = False
-        if not self._initialised:
-            all_seen = all(m.last_good_ns is not None for m in self._messages.values())
-            window_over = t_ns - self._start_ns >= self.startup_window_ns
-            if (all_seen and not faults & ~_NOT_BLOCKING_INIT.value) or window_over:
-                self._initialised = start_model = True
         measured = self._measurement_K(t_ns, faults)
+        start_model = False
+        if not self._initialised and self._start_due(t_ns, faults, measured):
+            self._initialised = start_model = True
         flags = FaultFlag(faults)
         mode, qualifiers, margin = self._publish(t_ns, flags, bool(substituted))
         verdict = TickVerdict(
@@ -324,6 +342,76 @@ class Supervisor:
         )
         self._last = verdict
         return verdict
+
+    def _start_due(self, t_ns: int, faults: int, measured: float | None) -> bool:
+        """The start rule (module doc): a plausible coolant, then the other inputs."""
+        if measured is not None and self._messages["CoolantData"].run < 2:
+            measured = None  # one frame is no evidence yet: a frozen sender repeats it
+        if measured is None:
+            self._first_coolant_ns = None
+            if not self.unmeasured_start:
+                return False
+            assert self._start_ns is not None
+            return t_ns - self._start_ns >= self.startup_window_ns
+        if self._first_coolant_ns is None:
+            self._first_coolant_ns = t_ns
+        all_seen = all(m.last_good_ns is not None for m in self._messages.values())
+        if all_seen and not faults & ~_NOT_BLOCKING_INIT.value:
+            return True
+        return t_ns - self._first_coolant_ns >= round(self.params.start_inputs_wait_s * _NS)
+
+    def start_waiting_for(self, t_ns: int) -> str:
+        """What the start waits for, in a few words ("" once started): for the start log line."""
+        if self._initialised:
+            return ""
+        m = self._messages["CoolantData"]
+        s = self._signals["temp_coolant_engine_out_K"]
+        if m.last_good_ns is None or m.run < 2:
+            if m.last_good_ns is not None:
+                why = "not confirmed by a second frame"
+            else:
+                why = "frames rejected by E2E" if m.debounce else "no frame yet"
+            return f"a plausible coolant temperature (CoolantData: {why})"
+        if s.implausible:
+            seen = f"{s.seen:.2f} K" if is_number(s.seen) else repr(s.seen)
+            return (
+                f"a plausible coolant temperature (read {seen}, outside {s.lo:.2f}..{s.hi:.2f} K)"
+            )
+        if s.faulty(t_ns):
+            return "a plausible coolant temperature (it jumped faster than a coolant can)"
+        if t_ns - m.last_good_ns > m.timeout_ns:
+            return "a plausible coolant temperature (CoolantData stopped)"
+        missing = [name for name, msg in self._messages.items() if msg.last_good_ns is None]
+        wait = self.params.start_inputs_wait_s
+        if missing:
+            return f"{', '.join(missing)} (at most {wait:g} s after the coolant)"
+        return f"inputs without faults (at most {wait:g} s after the coolant)"
+
+    @property
+    def converged(self) -> OutputConvergence:
+        """The latest convergence verdict of each output (from ``report_sigma``)."""
+        return self._converged
+
+    def on_start(self, t_ns: int) -> TickVerdict:
+        """The verdict of the tick where the model started, again with what the start itself
+        reported (``report_restored``), so that the first published status already says it."""
+        tick = self._last
+        if tick is None or tick.t_ns != t_ns:
+            return self.on_tick(t_ns)
+        faults = tick.faults
+        if self._restored.active(t_ns):
+            faults |= FaultFlag.RESTORED_STATE_UNTRUSTED
+        mode, qualifiers, margin = self._publish(t_ns, faults, bool(tick.substituted))
+        self._last = replace(
+            tick, mode=mode, faults=faults, qualifiers=qualifiers, valve_bridge_margin_K=margin
+        )
+        return self._last
+
+    def report_sigma(self, sigma: OutputSigma | None) -> OutputConvergence:
+        """Each output's 1-sigma as of now (None: unknown, nothing converged); the verdicts
+        published from now on use it. Returns the convergence verdict."""
+        self._converged = self.params.sigma_limits.converged(sigma)
+        return self._converged
 
     def on_model(self, t_ns: int, check: ModelCheck) -> TickVerdict:
         """After the model step of this tick: model faults, re-initialisation, final verdict."""
@@ -403,7 +491,19 @@ class Supervisor:
         ):
             coolant_q = Qualifier.SUBSTITUTE
         margin = self.params.fallback_valve_bridge_margin_K if mode is ServiceMode.FALLBACK else 0.0
-        return mode, Qualifiers(base, base, max(base, coolant_q)), margin
+        if mode is ServiceMode.INIT:
+            return mode, Qualifiers(base, base, base), margin
+        c = self._converged
+        degraded = max(base, Qualifier.DEGRADED)
+        return (
+            mode,
+            Qualifiers(
+                base if c.stagnant_coolant else degraded,
+                base if c.valve_bridge else degraded,
+                max(coolant_q, base if c.coolant_engine_out_model else degraded),
+            ),
+            margin,
+        )
 
     def _usable(self, name: str, t_ns: int, faults: int, blocking: int) -> bool:
         s = self._signals[name]
