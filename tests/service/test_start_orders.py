@@ -10,11 +10,12 @@ the mode the supervision counts is the mode published.
 
 from __future__ import annotations
 
+import json
 import logging
 
 import pytest
 from cantools.database import Database
-from start_rig import WALL0_NS, StartRig, first, mode_seconds
+from start_rig import WALL0_NS, S, StartRig, first, mode_seconds
 
 from vtms_ecu.canio.dbc import load_database
 from vtms_ecu.canio.faults import FaultFlag, Qualifier, ServiceMode
@@ -190,3 +191,32 @@ def test_a_late_sensor_rechecks_an_unchecked_start(db, vehicle, rigs, tmp_path, 
     assert rig.persist.plan.kind in (StartKind.WARM, StartKind.REINIT)
     last = rig.published[-1]
     assert last.qualifiers == (Q0, Q0, Q0) and not last.faults
+
+
+def test_a_restart_while_driving_resumes_from_the_file(db, vehicle, rigs, tmp_path) -> None:
+    """systemd's Restart=on-failure: killed at 305 s (last save ~5 s before), back 1.5 s later."""
+    path = tmp_path / "state.json"
+    drive = StartRig(db, vehicle, state_file=path)
+    rigs.append(drive)
+    drive.run(305.0)  # killed: no clean stop, the file is the last periodic save
+    saved = json.loads(path.read_bytes())
+    assert saved["version"] == 2 and saved["heat_bias"] != 0.0
+    restart_s = 1.5
+    rig = StartRig(db, vehicle, state_file=path, wall0_ns=WALL0_NS + round((305.0 + restart_s) * S))
+    rigs.append(rig)
+    after = rig.run(20.0)
+    reference = drive.run(restart_s + 20.0)[round(restart_s * 10) :]
+    plan = rig.persist.plan
+    assert plan.kind is StartKind.WARM and not plan.untrusted, plan.reason
+    # The learned heat bias goes on from where it was saved.
+    assert plan.heat_bias == saved["heat_bias"]
+    # INIT only until the coolant's second frame: far less than a second.
+    resumed = first(after, lambda p: p.mode is not ServiceMode.INIT)
+    assert resumed is not None and resumed <= 1.0
+    assert not any(p.faults & FaultFlag.RESTORED_STATE_UNTRUSTED for p in after)
+    assert after[-1].qualifiers == (Q0, Q0, Q0)
+    # The valve bridge is back with the uninterrupted run within a few kelvin: the gap's
+    # doubt (the engine may have run on, or stopped) is carried in its sigma meanwhile.
+    vb = [abs(a.temps_degC["ValveBridgeTemp"] - b.temps_degC["ValveBridgeTemp"])
+          for a, b in zip(after, reference, strict=False)]  # fmt: skip
+    assert max(vb[-50:]) < 3.0, vb[::10]

@@ -17,6 +17,7 @@ BENCHMARKS: dict[str, str] = {
     "calibration": "vtms_ecu.calibration.bench:run",
     "fleet": "vtms_ecu.fleet.bench:run",
     "install": "vtms_ecu.install_bench:run",
+    "soak": "vtms_ecu.service.soak:run",
 }
 
 
@@ -30,12 +31,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "--quick", action="store_true", help="shorter runs (a smoke test, not the figures)"
     )
     p.add_argument("--duration", type=float, help="run length [s] of timed suites (service: 600)")
+    p.add_argument("--hours", type=float, help="simulated hours of the soak suite (default 24)")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     module, func = BENCHMARKS[args.suite].split(":")
     extra = {"duration_s": args.duration} if args.duration is not None else {}
+    if args.hours is not None:
+        extra["hours"] = args.hours
     report = getattr(importlib.import_module(module), func)(args.quick, **extra)
     if args.json:
         print(json.dumps(report.as_dict()))
