@@ -11,8 +11,9 @@ Four ways to start (`StartKind`):
 WARM    a usable file; the network, propagated with the engine off over the elapsed wall-clock
         time toward the ambient (`model.cooldown.CoolDown`, exact), predicts an engine-outlet
         coolant temperature within `plausible_band_K` of the measured one. Every node is then
-        known to the sensor's tolerance, unless the engine runs now and the state as saved
-        (the engine ran on through the gap: a restart of the service while driving) fits the
+        known to the sensor's tolerance, unless the engine runs now or ran at the save
+        (``supervision.engine_running`` in the file) and the state run on through the gap at
+        the operating point of now (a restart of the service while driving) fits the
         measurement as well; then the start is the midpoint of the two and each node is
         uncertain by their difference (a uniform spread between them).
 REINIT  a usable file whose prediction is further away than that (a block heater, a soak of
@@ -51,6 +52,8 @@ __all__ = ["StartKind", "StartParams", "StartPlan", "plan_start", "recheck", "ru
 
 _SOLIDS = [NODE_INDEX[name] for name in SOLIDS]
 _SQRT12 = math.sqrt(12.0)
+#: The longest gap stepped at the operating point of now (beyond it the coolant decides).
+_RUN_ON_MAX_S = 600.0
 
 
 class StartKind(Enum):
@@ -155,20 +158,24 @@ def plan_start(
             heat_bias=bias,
         )  # fmt: skip
 
+    # The engine may have run on through the gap (the service restarted while driving) if
+    # it ran at the save or runs now; then the state as saved is a second hypothesis.
+    may_have_run = running is not None or stored.supervision.get("engine_running") is True
+    ran_on_state = _run_on(cooldown.model, stored.state, running, elapsed_s)
     if coolant is None:
         # No evidence either way: the stored state is the best guess, but it is not checked.
-        state, std = _ran_on(predicted, stored.state, running, p.plausible_band_K)
+        state, std = _ran_on(predicted, ran_on_state, may_have_run, p.plausible_band_K)
         return restored(
             StartKind.UNCHECKED, "no coolant measurement to check it against", state, std
         )
     gap = coolant - predicted_out
     if abs(gap) <= p.plausible_band_K:
-        held_gap = abs(coolant - float(stored.state.temps_K[ENGINE_OUTLET]))
-        ran_on = running if held_gap <= p.plausible_band_K else None
-        state, std = _ran_on(predicted, stored.state, ran_on, p.sensor_tolerance_K)
+        held_gap = abs(coolant - float(ran_on_state.temps_K[ENGINE_OUTLET]))
+        ran_on = may_have_run and held_gap <= p.plausible_band_K
+        state, std = _ran_on(predicted, ran_on_state, ran_on, p.sensor_tolerance_K)
         why = f"prediction within {abs(gap):.1f} K of the measurement"
-        if ran_on is not None:
-            why += "; the engine runs and may have run on: halfway to the state as saved"
+        if ran_on:
+            why += "; the engine may have run on: halfway to running on through the gap"
         return restored(StartKind.WARM, why, state, std)
     cause = "warmer" if gap > 0 else "colder"
     hint = " (block heater?)" if gap > 0 else " (longer soak than the clock says?)"
@@ -239,12 +246,25 @@ def running_lead_K(model: Model, temp_K: float, inputs: Inputs, soak_s: float) -
     return lead
 
 
+def _run_on(model: Model, saved: State, running: Inputs | None, elapsed_s: float) -> State:
+    """The state had the engine run on through the gap: stepped at the operating point of
+    now (the best guess of the gap's), or the state as saved when the engine stands now."""
+    if running is None or elapsed_s <= 0.0:
+        return saved
+    span = min(elapsed_s, _RUN_ON_MAX_S)
+    steps = max(1, math.ceil(span))
+    state = saved
+    for _ in range(steps):
+        state, _ = model.step(state, running, span / steps)
+    return state
+
+
 def _ran_on(
-    predicted: State, saved: State, running: Inputs | None, base_std_K: float
+    predicted: State, saved: State, ran_on: bool, base_std_K: float
 ) -> tuple[State, FloatArray]:
-    """The propagated state, or (the engine runs) halfway to the state as saved, which it is
-    if the engine ran on through the gap; each node uncertain by the spread between the two."""
-    if running is None:
+    """The propagated state, or (``ran_on``: the engine may have run on through the gap)
+    halfway to the state had it run on; each node uncertain by the spread between the two."""
+    if not ran_on:
         return predicted, np.full(N_NODES, base_std_K)
     a, b = predicted.temps_K, saved.temps_K
     temps = 0.5 * (a + b)

@@ -415,8 +415,14 @@ class ServiceCore:
             vehicle_id=self.vehicle.id,
             vehicle_digest=self.vehicle.digest,
             model_state=self._state,
+            supervision={"engine_running": self._engine_running()},
             heat_bias=self._observer.theta,
         )
+
+    def _engine_running(self) -> bool:
+        """The engine ran at the latest tick, as the model was told (substitutes included)."""
+        v = self._verdict
+        return v is not None and v.inputs.get("engine_running") is True
 
     def restore(self, snapshot: CoreSnapshot | State) -> None:
         """Continue from a stored model state (a :class:`CoreSnapshot` or a bare ``State``).

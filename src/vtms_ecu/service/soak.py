@@ -122,7 +122,7 @@ def _poisson(rng: random.Random, mean: float) -> int:
 class HourSample:
     """The run at the end of one simulated hour (clock time, key-offs included)."""
 
-    hour: int
+    hour: float  # clock time of the sample [h]
     rss_MB: float
     live_objects: int
     tick_median_us: float  # the loop's wall time per tick over that hour (ticks of it)
@@ -190,7 +190,9 @@ class _Process:
 
 
 class _Soak:
-    def __init__(self, db: Database, vehicle: Vehicle, workdir: Path, seed: int) -> None:
+    def __init__(
+        self, db: Database, vehicle: Vehicle, workdir: Path, seed: int, sample_s: float
+    ) -> None:
         self.db, self.vehicle = db, vehicle
         self.rng = random.Random(seed + 1)
         self.clock = FakeClock()
@@ -213,7 +215,8 @@ class _Soak:
         self._tick_us: list[float] = []
         self._valid = 0
         self._published = 0
-        self._next_hour = 1
+        self._sample_ns = round(sample_s * _NS)
+        self._next_sample_ns = self._sample_ns
 
     def _checkers_names(self) -> tuple[str, ...]:
         return ("VirtualTemps", "VirtualTempStatus")
@@ -228,7 +231,7 @@ class _Soak:
             self._tick_us.append((now - self._last_tick_wall) * 1e6)
         self._last_tick_wall = now
         self.result.ticks += 1
-        if scheduled_ns >= self._next_hour * _HOUR_NS:
+        if scheduled_ns >= self._next_sample_ns:
             self._sample()
 
     def _sample(self) -> None:
@@ -236,7 +239,7 @@ class _Soak:
         ticks = sorted(self._tick_us) or [0.0]
         self.result.hours.append(
             HourSample(
-                self._next_hour,
+                self._next_sample_ns / _HOUR_NS,
                 _rss_MB(),
                 len(gc.get_objects()),
                 statistics.median(ticks),
@@ -245,7 +248,7 @@ class _Soak:
             )
         )
         self._tick_us = []
-        self._next_hour += 1
+        self._next_sample_ns += self._sample_ns
 
     # -- checks ----------------------------------------------------------------------------
     def resync(self) -> None:
@@ -307,7 +310,10 @@ class _Soak:
             s = (sigma.stagnant_coolant, sigma.valve_bridge, sigma.coolant_engine_out_model)[i]
             error = abs(float(temps[signal]) + 273.15 - float(truth[node]))
             if error > 3.0 * s + 1.0:
-                self.result.fail("valid_beyond_3_sigma", f"{signal} {error:.1f} K, sigma {s:.1f}")
+                self.result.fail(
+                    "valid_beyond_3_sigma",
+                    f"{signal} {error:.1f} K, sigma {s:.1f} at {self.clock.now_ns() / _NS:.0f} s",
+                )
 
     # -- the schedule ----------------------------------------------------------------------
     def send_inputs(self) -> None:
@@ -372,9 +378,11 @@ def run_soak(
     *,
     seed: int = 1,
     schedule: list[Drive | KeyOff] | None = None,
+    sample_s: float = 3600.0,
 ) -> SoakResult:
-    """Run the schedule (default: `make_schedule(hours, seed)`); see the module doc."""
-    soak = _Soak(db, vehicle, workdir, seed)
+    """Run the schedule (default: `make_schedule(hours, seed)`), sampling memory and tick
+    time every ``sample_s`` of clock time; see the module doc."""
+    soak = _Soak(db, vehicle, workdir, seed, sample_s)
     plan = schedule if schedule is not None else make_schedule(hours, seed)
     quiet = logging.getLogger("vtms_ecu")
     level = quiet.level
@@ -386,7 +394,7 @@ def run_soak(
                 soak.drive(item)
             else:
                 soak.key_off(item)
-        if soak._next_hour * _HOUR_NS <= soak.clock.now_ns() + _NS:
+        if soak._next_sample_ns <= soak.clock.now_ns() + _NS:
             soak._sample()
     finally:
         quiet.setLevel(level)
@@ -435,7 +443,7 @@ def run(quick: bool, hours: float | None = None, duration_s: float | None = None
         load_avg_1min=os.getloadavg()[0],
     )
     for sample in r.hours:
-        f[f"hour_{sample.hour}"] = (
+        f[f"hour_{sample.hour:g}"] = (
             f"rss {sample.rss_MB:.1f} MB, {sample.live_objects} objects, tick median "
             f"{sample.tick_median_us:.0f} us p99 {sample.tick_p99_us:.0f} us ({sample.ticks})"
         )

@@ -63,8 +63,8 @@ def _number(x: object) -> float | None:
 class CoreSnapshot:
     """What must survive a restart: the model state and the vehicle it belongs to.
 
-    ``model_state`` is None while the model has not started. ``supervision`` is reserved for
-    supervision state that must survive (None in this version).
+    ``model_state`` is None while the model has not started. ``supervision`` is what the
+    start decision needs besides the state: ``engine_running`` at the snapshot.
     """
 
     t_ns: int
