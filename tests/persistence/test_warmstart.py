@@ -167,23 +167,28 @@ def test_a_running_engine_puts_the_metal_halfway_to_its_lead(model, cooldown):
     assert "engine runs" in running.reason
 
 
-def test_a_restart_while_the_engine_runs_is_halfway_to_the_state_as_saved(
-    vehicle, cooldown, hot_state
+def test_a_restart_while_the_engine_runs_is_halfway_to_running_on(
+    vehicle, model, cooldown, hot_state
 ):
-    # Saved 10 s ago: the cool-down and the state as saved both fit the coolant reading.
+    # Saved 10 s ago: the cool-down and running on at the operating point of now both fit
+    # the coolant reading (the outlet moves little in 10 s; the metal moves a lot).
     load = Inputs(2000 * np.pi / 30, 8.0e5, 80 / 3.6, AMBIENT_K, True)
     now = SAVED_NS + 10 * NS
     measured = float(hot_state.temps_K[ENGINE_OUTLET])
-    decoded = _decoded(vehicle, hot_state)
+    decoded = _decoded(vehicle, hot_state)  # saved with the engine standing
     off = plan_start(cooldown, decoded, now, measured, AMBIENT_K)
     on = plan_start(cooldown, decoded, now, measured, AMBIENT_K, running=load)
     assert off.kind is on.kind is StartKind.WARM and not on.untrusted
-    assert set(off.std_K) == {1.0}  # the engine stands: the cool-down is what happened
+    assert set(off.std_K) == {1.0}  # the engine stands and stood: the cool-down happened
     predicted = cooldown.propagate(hot_state, 10.0, AMBIENT_K).temps_K
-    expected = 0.5 * (predicted + hot_state.temps_K)
-    assert np.allclose(on.state.temps_K, expected)
-    spread = np.abs(hot_state.temps_K - predicted)
+    ran_on = hot_state
+    for _ in range(10):
+        ran_on, _ = model.step(ran_on, load, 1.0)
+    assert np.allclose(on.state.temps_K, 0.5 * (predicted + ran_on.temps_K))
+    spread = np.abs(ran_on.temps_K - predicted)
+    assert spread[VALVE_BRIDGE] > 5.0  # the case is not trivial
     assert np.allclose(on.std_K, spread / np.sqrt(12.0) + 1.0)
+    assert "run on" in on.reason
 
 
 def test_a_late_coolant_value_rechecks_an_unchecked_start(vehicle, cooldown, hot_state):
