@@ -43,7 +43,7 @@ from vtms_ecu.model.network import Inputs, Model, State
 from vtms_ecu.model.observer import Observer, hot_state, reinitialise
 from vtms_ecu.model.params import ENGINE_OUTLET, HEAD_JACKET, N_NODES, VALVE_BRIDGE
 from vtms_ecu.persistence.warmstart import StartKind, StartParams, StartPlan, plan_start
-from vtms_ecu.supervision.convergence import OutputConvergence, OutputSigma
+from vtms_ecu.supervision.convergence import OutputConvergence, OutputSigma, SigmaLimits
 from vtms_ecu.supervision.model_monitor import ModelCheck
 from vtms_ecu.supervision.supervisor import (
     Qualifiers,
@@ -76,10 +76,17 @@ _INVALID = ModelCheck(math.nan, False, False, math.nan, math.nan)
 
 
 def supervision_params_for(vehicle: Vehicle) -> SupervisionParams:
-    """Supervision thresholds for one vehicle: the fallback point is rated speed, full load."""
+    """Supervision thresholds for one vehicle: the fallback point is rated speed, full load;
+    the sigma limits are the vehicle file's (``[uncertainty.limits_K]``)."""
+    limits = vehicle.uncertainty.limits_K
     return SupervisionParams(
         fallback_engine_speed_rad_s=vehicle.engine.rated_speed_rad_s,
         fallback_bmep_Pa=vehicle.engine.full_load_bmep_Pa,
+        sigma_limits=SigmaLimits(
+            stagnant_coolant_K=limits["stagnant_coolant"],
+            valve_bridge_K=limits["valve_bridge"],
+            coolant_engine_out_model_K=limits["coolant_engine_out_model"],
+        ),
     )
 
 

@@ -44,11 +44,12 @@ NOT_CONVERGED = OutputConvergence(False, False, False)
 class SigmaLimits:
     """The largest 1-sigma [K] at which an output may be published Valid.
 
-    Defaults: the valve bridge at the uncalibrated model's own accuracy aim (a 2-sigma band of
-    25 K), so that a start is over once what is left of its initial guess is no larger than
-    the model's own error; the stagnant coolant at 3 K, about the model's coolant error
-    uncalibrated; the engine-out coolant model, which the sensor corrects directly, at 2 K
-    (twice the sensor's tolerance).
+    The service takes them from the vehicle file (``[uncertainty.limits_K]``). These defaults
+    stand where no vehicle says: the valve bridge at the uncalibrated model's own accuracy
+    aim (a 2-sigma band of 25 K), so that a start is over once what is left of its initial
+    guess is no larger than the model's own error; the stagnant coolant at 3 K, about the
+    model's coolant error uncalibrated; the engine-out coolant model, which the sensor
+    corrects directly, at 2 K (twice the sensor's tolerance).
     """
 
     stagnant_coolant_K: float = 3.0
