@@ -25,6 +25,7 @@ BENCHMARKS: dict[str, str] = {
     "fleet": "vtms_ecu.fleet.bench:run",
     "install": "vtms_ecu.install_bench:run",
     "plant": "vtms_ecu.sim.bench:run",
+    "soak": "vtms_ecu.service.soak:run",
 }
 
 # Environment variables that change what a suite measures: a results file names those set.
@@ -53,6 +54,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         metavar="FILE.md",
         help="also write the figures as a Markdown results file (docs/measured/SUITE.md)",
     )
+    p.add_argument("--hours", type=float, help="simulated hours of the soak suite (default 24)")
     p.set_defaults(run=run)
 
 
@@ -70,6 +72,8 @@ def command_line(args: argparse.Namespace) -> str:
 def run(args: argparse.Namespace) -> int:
     module, func = BENCHMARKS[args.suite].split(":")
     extra = {"duration_s": args.duration} if args.duration is not None else {}
+    if args.hours is not None:
+        extra["hours"] = args.hours
     report = getattr(importlib.import_module(module), func)(args.quick, **extra)
     if args.write_docs is not None:
         args.write_docs.parent.mkdir(parents=True, exist_ok=True)

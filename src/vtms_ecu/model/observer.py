@@ -171,17 +171,21 @@ class Observer:
         """True if the covariance carries the vehicle file's parameter uncertainty."""
         return self._factor.shape[1] > 0
 
-    def reset(self, keep_heat_bias: bool = False, std_K: FloatArray | None = None) -> None:
+    def reset(
+        self, keep_heat_bias: bool = False, std_K: FloatArray | None = None, *, exact: bool = False
+    ) -> None:
         """Forget the covariance (after a re-initialisation): the state is uncertain again.
 
-        ``std_K`` (per node) replaces the default initial std where it is larger: a state
-        started without knowing the engine's history is that uncertain.
+        ``std_K`` (per node) replaces the default initial std where it is larger (a state
+        started without knowing the engine's history is that uncertain); with ``exact`` it is
+        the 1-sigma of each node's initial temperature as the caller knows it (a start plan).
         """
         p = self.params
         diag = np.full(self._n, p.initial_std_K**2)
         diag[RADIATOR] = (2.0 * p.initial_std_K) ** 2  # the radiator is far from the sensor
         if std_K is not None:
-            diag[:N_NODES] = np.maximum(diag[:N_NODES], np.square(std_K))
+            std2 = np.square(np.asarray(std_K, dtype=np.float64))
+            diag[:N_NODES] = std2 if exact else np.maximum(diag[:N_NODES], std2)
         if p.estimate_heat_bias:
             diag[N_NODES] = 0.1**2
             if not keep_heat_bias:

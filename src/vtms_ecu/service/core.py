@@ -13,12 +13,14 @@ is due (:mod:`vtms_ecu.service.outputs`). Each step's sigma of every output (the
 covariance with the vehicle file's parameter uncertainty, plus its structure error) goes to
 the supervision, which degrades an output whose sigma is above its limit.
 
-Before the supervision leaves INIT the model does not run: the frames carry the cold-start
-temperature estimate with qualifier NotAvailable and no sigma. A model started without a
-trusted state on an engine that may have run gets the uncertainty of not knowing how far its
-metal leads the coolant (:meth:`ServiceCore.start_std_K`). A model state that is not finite or
-leaves its bounds is re-initialised (and reported to the supervisor: ModelStateInvalid,
-fallback).
+Before the supervision leaves INIT the model does not run: the frames carry the latest
+measured coolant (else ambient) temperature with qualifier NotAvailable and no sigma; the start
+waits for a plausible coolant value and logs once, per cause, what it waits for. The start plan
+(:mod:`vtms_ecu.persistence.warmstart`; with a state file from the start hook) gives the
+initial state and the 1-sigma of each node, which seeds the observer's covariance; an output
+whose sigma is above its limit is published Degraded at best (:mod:`vtms_ecu.supervision.sigma`),
+so each output converges on its own. A model state that is not finite or leaves its bounds is
+re-initialised (and reported to the supervisor: ModelStateInvalid, fallback).
 """
 
 from __future__ import annotations
@@ -43,8 +45,9 @@ from vtms_ecu.model.network import Inputs, Model, State
 from vtms_ecu.model.observer import Observer, hot_state, reinitialise
 from vtms_ecu.model.output_sigma import OutputSigma
 from vtms_ecu.model.params import ENGINE_OUTLET, N_NODES
+from vtms_ecu.persistence.warmstart import StartKind, StartParams, StartPlan, plan_start
 from vtms_ecu.supervision.model_monitor import ModelCheck
-from vtms_ecu.supervision.sigma import NOT_AVAILABLE, OutputSigmas, SigmaRule
+from vtms_ecu.supervision.sigma import NOT_AVAILABLE, OutputConvergence, OutputSigmas, SigmaRule
 from vtms_ecu.supervision.supervisor import (
     Qualifiers,
     SupervisionParams,
@@ -56,7 +59,7 @@ from vtms_ecu.vehicle import Vehicle, load_vehicle
 from .inputs import RECEIVE_COUNTERS, Receiver, si_limits
 from .logfmt import RateLimiter
 from .outputs import OUTPUT_NODES, OutputFrames
-from .status import CoreSnapshot, CoreStatus, StartHook
+from .status import CoreSnapshot, CoreStatus, StartHook, measured_ambient, running_inputs
 
 __all__ = [
     "OUTPUT_NODES",
@@ -75,8 +78,6 @@ GAP_LIMIT_S = 10.0
 
 #: Bounds of every node of a sane model state [K]: far beyond any engine, short of nonsense.
 STATE_BOUNDS_K = (150.0, 2000.0)
-#: A start whose coolant is this close to the ambient is a soaked engine: no node leads it.
-SOAKED_WITHIN_K = 5.0
 _INVALID = ModelCheck(math.nan, False, False, math.nan, math.nan)
 
 
@@ -151,6 +152,9 @@ class ServiceCore:
         self._model_sigma_K: list[float] | None = None  # OutputSigmas order; None: no model
         self._sigmas_K = NOT_AVAILABLE
         self._start_hook: StartHook | None = None
+        self._restored_bias = 0.0
+        self._start_kind: StartKind | None = None
+        self._waiting_for = ""
 
     @classmethod
     def from_config(cls, config: ServiceConfig) -> ServiceCore:
@@ -197,16 +201,27 @@ class ServiceCore:
         if deadline_missed:
             self._count["tick.deadline_missed"] += 1
         self._lag_ns = max(int(lag_ns), 0)
-        verdict = self._supervisor.on_tick(t_ns, deadline_missed)
+        sup = self._supervisor
+        if self._state is None:
+            hook = self._start_hook
+            sup.unmeasured_start = self._restored is not None or (
+                hook is not None and hook.has_stored_state
+            )
+        verdict = sup.on_tick(t_ns, deadline_missed)
         for name in verdict.timed_out:
             self._decoder.reset(name)
         if verdict.start_model and self._state is None:
             self._start_model(verdict, t_ns)
+            verdict = sup.on_start(t_ns)
         elif self._state is not None and last is not None and t_ns > last:
+            if self._start_kind is StartKind.UNCHECKED and verdict.measurement_K is not None:
+                self._recheck(verdict, t_ns)
             verdict = self._step((t_ns - last) / _NS, verdict, t_ns)
+        elif self._state is None:
+            self._log_waiting(t_ns)
         self._last_tick_ns = t_ns
         if self._start_hook is not None:
-            verdict = self._start_hook.adjust(verdict)
+            self._start_hook.on_verdict(verdict)
         self._verdict = verdict
         self._temps_K = self._outputs.published_temps(self._state, verdict)
         self._sigmas_K = self._outputs.published_sigmas(self._model_sigma_K, verdict)
@@ -243,20 +258,64 @@ class ServiceCore:
     def _start_model(self, verdict: TickVerdict, t_ns: int) -> None:
         self._count["model.start"] += 1
         restored, self._restored = self._restored, None
-        if restored is None and self._start_hook is not None:
-            restored = self._start_hook.initial_state(verdict, t_ns)
         if restored is not None:
-            self._state = restored
-            self._observer.reset()
+            tol = StartParams().sensor_tolerance_K
+            plan = StartPlan(
+                StartKind.WARM, restored, "restored", (tol,) * N_NODES,
+                heat_bias=self._restored_bias,
+            )  # fmt: skip
+        elif self._start_hook is not None:
+            plan = self._start_hook.initial_state(verdict, t_ns)
         else:
-            self._state = State.uniform(verdict.initial_temp_K)
-            self._observer.reset(std_K=self.start_std_K(verdict))
-        self._update_sigma(self._state)
+            if self._cooldown is None:
+                self._cooldown = CoolDown(self._model)
+            plan = plan_start(
+                self._cooldown,
+                None,
+                0,
+                verdict.measurement_K,
+                measured_ambient(verdict),
+                running=running_inputs(verdict),
+            )
+            _log.info(plan.log_line())
+        self._apply_plan(plan, keep_heat_bias=False)
         _log.info(
-            "model_started restored=%s initial_degC=%.1f",
-            restored is not None,
-            K_to_degc(float(self._state.temps_K[ENGINE_OUTLET])),
+            "model_started kind=%s initial_degC=%.1f",
+            plan.kind.value,
+            K_to_degc(float(plan.state.temps_K[ENGINE_OUTLET])),
         )
+
+    def _apply_plan(self, plan: StartPlan, keep_heat_bias: bool) -> None:
+        self._state = plan.state
+        self._start_kind = plan.kind
+        self._observer.reset(keep_heat_bias=keep_heat_bias, std_K=np.array(plan.std_K), exact=True)
+        if not keep_heat_bias:
+            self._observer.theta = plan.heat_bias
+        self._update_sigma(plan.state)
+
+    def _recheck(self, verdict: TickVerdict, t_ns: int) -> None:
+        """The first plausible coolant value after an unchecked start (the hook decides)."""
+        assert self._start_hook is not None and self._state is not None
+        plan = self._start_hook.recheck(self._state, verdict, t_ns)
+        if plan.kind is StartKind.WARM:
+            self._start_kind = plan.kind  # confirmed: state and covariance kept
+        else:
+            self._count["model.reinit"] += 1
+            self._apply_plan(plan, keep_heat_bias=True)
+
+    def _log_waiting(self, t_ns: int) -> None:
+        """One log line per cause the start waits for (not one per tick)."""
+        why = self._supervisor.start_waiting_for(t_ns)
+        if why == self._waiting_for:
+            return
+        self._waiting_for = why
+        rejected = {
+            status.value: n
+            for (message, status), n in self._decoder.counters.items()
+            if message == "CoolantData" and not status.usable and n
+        }
+        detail = "".join(f", {k} {n}" for k, n in sorted(rejected.items()))
+        _log.warning("start waiting for %s%s", why, detail)
 
     def _step(self, dt_s: float, verdict: TickVerdict, t_ns: int) -> TickVerdict:
         """Model step (corrected by the observer while the sensor is plausible), then the
@@ -310,8 +369,6 @@ class ServiceCore:
                 state = reinitialise(state, final.reinit_K)
                 self._observer.reset(keep_heat_bias=True, std_K=self._node_std_K())
             self._update_sigma(state)
-        if self._start_hook is not None:
-            self._start_hook.after_step(self._state, state, inputs, dt_s)  # type: ignore[arg-type]
         self._state = state
         return final
 
@@ -394,25 +451,6 @@ class ServiceCore:
         lead: FloatArray = np.maximum(temps - float(temps[ENGINE_OUTLET]), 0.0) / math.sqrt(3.0)
         return lead
 
-    def start_std_K(self, verdict: TickVerdict) -> FloatArray | None:
-        """Initial std of each node of a uniform start at ``verdict.initial_temp_K``.
-
-        A soaked engine (its coolant within SOAKED_WITHIN_K of a measured ambient): None, the
-        observer's default. Otherwise the engine may have run until now: each node may lead
-        the coolant by anything up to its lead at the fallback operating point (full load),
-        RMS lead / sqrt(3) from the uniform start.
-        """
-        ambient = verdict.inputs.get("temp_ambient_K")
-        measured_ambient = "temp_ambient_K" not in verdict.substituted
-        if (
-            measured_ambient
-            and isinstance(ambient, float)
-            and abs(verdict.initial_temp_K - ambient) <= SOAKED_WITHIN_K
-        ):
-            return None
-        hot = self._hot_state(verdict.initial_temp_K, Inputs(**verdict.inputs))  # type: ignore[arg-type]
-        return self._lead_std_K(hot)
-
     def _hot_state(self, temp_K: float, inputs: Inputs) -> State:
         """A state from scratch that errs hot: the metal as hot above ``temp_K`` as at the
         fallback operating point (full load)."""
@@ -427,9 +465,8 @@ class ServiceCore:
 
     # ------------------------------------------------------------------ hooks
     def set_start_hook(self, hook: StartHook | None) -> None:
-        """Let persistence choose the initial state when INIT ends, follow each model step and
-        hold back the published mode, qualifiers and faults until that start is complete
-        (:class:`vtms_ecu.service.persist.CorePersistence`)."""
+        """Let persistence plan the start when INIT ends, re-check an unchecked start and see
+        every published verdict (:class:`vtms_ecu.service.persist.CorePersistence`)."""
         self._start_hook = hook
 
     def set_fault(self, flag: FaultFlag, active: bool = True) -> None:
@@ -459,7 +496,14 @@ class ServiceCore:
             vehicle_id=self.vehicle.id,
             vehicle_digest=self.vehicle.digest,
             model_state=self._state,
+            supervision={"engine_running": self._engine_running()},
+            heat_bias=self._observer.theta,
         )
+
+    def _engine_running(self) -> bool:
+        """The engine ran at the latest tick, as the model was told (substitutes included)."""
+        v = self._verdict
+        return v is not None and v.inputs.get("engine_running") is True
 
     def restore(self, snapshot: CoreSnapshot | State) -> None:
         """Continue from a stored model state (a :class:`CoreSnapshot` or a bare ``State``).
@@ -471,20 +515,38 @@ class ServiceCore:
         state = snapshot.model_state if isinstance(snapshot, CoreSnapshot) else snapshot
         if state is None:
             return
+        bias = snapshot.heat_bias if isinstance(snapshot, CoreSnapshot) else 0.0
         temps = np.asarray(state.temps_K, dtype=np.float64)
         if temps.shape != (N_NODES,) or not np.all(np.isfinite(temps)):
             raise ValueError(f"a model state has {N_NODES} finite node temperatures")
         if self._state is None:
             self._restored = state
+            self._restored_bias = bias
         else:
             self._state = state
             self._observer.reset()
+            self._observer.theta = bias
             self._update_sigma(state)
 
     # ------------------------------------------------------------------ readers
     @property
     def model_state(self) -> State | None:
         return self._state
+
+    @property
+    def converged(self) -> OutputConvergence:
+        """Per output: its sigma is within its limit (the supervision's latest verdict)."""
+        return self._supervisor.converged
+
+    @property
+    def output_sigma(self) -> OutputSigmas | None:
+        """Each output's 1-sigma after the latest step [K] (None: the model does not run)."""
+        return None if self._model_sigma_K is None else OutputSigmas(*self._model_sigma_K)
+
+    @property
+    def heat_bias(self) -> float:
+        """The observer's learned relative wall-heat error."""
+        return self._observer.theta
 
     @property
     def mode(self) -> ServiceMode:

@@ -129,6 +129,9 @@ class SupervisionParams:
     frozen_sensor_span_K: float = 0.5
     frozen_model_span_K: float = 10.0
     model: ModelMonitorParams = field(default_factory=ModelMonitorParams)
+    # Once a plausible coolant temperature is there, the start waits this long for the other
+    # inputs (five cycles of the 100 ms messages) before it takes their substitutes.
+    start_inputs_wait_s: float = 0.5
 
 
 class CombinationCheck:

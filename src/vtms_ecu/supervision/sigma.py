@@ -17,7 +17,7 @@ from typing import NamedTuple
 from vtms_ecu.canio.faults import Qualifier
 from vtms_ecu.supervision.verdicts import Qualifiers
 
-__all__ = ["NOT_AVAILABLE", "OutputSigmas", "SigmaRule"]
+__all__ = ["NOT_AVAILABLE", "OutputConvergence", "OutputSigmas", "SigmaRule"]
 
 
 class OutputSigmas(NamedTuple):
@@ -33,6 +33,24 @@ class OutputSigmas(NamedTuple):
 NOT_AVAILABLE = OutputSigmas(math.nan, math.nan, math.nan, math.nan)
 
 
+class OutputConvergence(NamedTuple):
+    """Per output (Qualifiers' fields): True when its sigma is within its limit."""
+
+    stagnant_coolant: bool
+    valve_bridge: bool
+    coolant_engine_out_model: bool
+    oil: bool
+
+    @property
+    def all(self) -> bool:
+        return (
+            self.stagnant_coolant
+            and self.valve_bridge
+            and self.coolant_engine_out_model
+            and self.oil
+        )
+
+
 @dataclass(frozen=True, slots=True)
 class SigmaRule:
     """``sigma <= limit``: the output may keep the qualifier of the mode; else at least
@@ -45,9 +63,10 @@ class SigmaRule:
         """From output name -> limit [K] (``Uncertainty.limits_K``)."""
         return cls(OutputSigmas(*(float(limits_K[name]) for name in OutputSigmas._fields)))
 
-    def within(self, sigmas: OutputSigmas) -> tuple[bool, ...]:
-        """Per output (OutputSigmas order): is its sigma within its limit (converged)?"""
-        return tuple(s <= lim for s, lim in zip(sigmas, self.limits_K, strict=True))
+    def within(self, sigmas: OutputSigmas | None) -> OutputConvergence:
+        """Per output: is its sigma within its limit (converged)? None: no sigma, none is."""
+        sigmas = NOT_AVAILABLE if sigmas is None else sigmas
+        return OutputConvergence(*(s <= lim for s, lim in zip(sigmas, self.limits_K, strict=True)))
 
     def qualifier(self, base: Qualifier, sigma_K: float, limit_K: float) -> Qualifier:
         """The qualifier of one output whose mode gives ``base``."""
