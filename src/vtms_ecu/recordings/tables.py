@@ -106,9 +106,9 @@ PHYSICAL_RANGES: dict[str, tuple[float, float]] = {
     "coolant_engine_out_degC": (-50.0, 150.0),  # pressurised coolant boils near 130 degC
     "coolant_radiator_out_degC": (-50.0, 150.0),
     "oil_temp_degC": (-50.0, 200.0),
-    # bench references: a valve-bridge thermocouple reads metal far above the coolant
-    "valve_bridge_degC": (-50.0, 600.0),
-    "head_jacket_coolant_degC": (-50.0, 200.0),
+    # The reference channels (valve_bridge_degC, ...) are passed through as read: their
+    # faults (an open thermocouple's 1372 degC, a stuck or lagging one) are judged and reported
+    # by the rules that score against them (vtms_ecu.accuracy.checks).
     # the OBD presets' raw columns, before BMEP is estimated from them
     "load_pct": (0.0, 100.0),
     "maf_g_s": (0.0, 2000.0),
