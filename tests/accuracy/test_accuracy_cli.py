@@ -83,9 +83,10 @@ def test_scores_per_phase_and_qualifier_with_sigma_only_when_published(report):
     m = s["phases"]["all"]["all"]
     assert (m["within_2sigma"] is not None) == sigma
     assert (s["valid_beyond_3sigma"] is not None) == sigma
-    # the oil has no qualifier: per-qualifier rows are absent, not invented
+    # the oil's rows per qualifier come from its own qualifier (OilTempModelQual)
     oil = _score(route, "OilTempModel", "truth")
-    assert oil["phases"]["all"]["0"] is None and oil["phases"]["all"]["all"]["n"] > 0
+    by_q = oil["phases"]["all"]
+    assert by_q["0"] is not None and 0 < by_q["0"]["n"] <= by_q["all"]["n"]
     # the channel map adds the production sensor as a reference for the outlet model
     _score(route, "CoolantTempEngineOutModel", "reference")
 

@@ -8,10 +8,12 @@ in ``ReadStats``; never an exception other than the DataError of an unusable fil
 
 from __future__ import annotations
 
+import gc
 import gzip
 import importlib.util
 import itertools
 import tempfile
+import warnings
 from pathlib import Path
 
 import pytest
@@ -86,7 +88,13 @@ def test_a_mutated_mf4_reads_without_an_exception(originals, data):
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "m.mf4"
         path.write_bytes(blob)
-        _check(path, None)
+        # asammdf leaves the temporary file of an MDF it could not build to the garbage
+        # collector (a ResourceWarning whenever the collector runs, in whichever test): its
+        # leak, not the reader's; collected here, inside the example that caused it.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ResourceWarning)
+            _check(path, None)
+            gc.collect()
 
 
 @pytest.mark.parametrize("suffix", [".log", ".blf", ".asc"])

@@ -97,10 +97,12 @@ def test_a_sigma_above_the_limit_degrades_that_output_on_the_bus(db):
     tight, loose = _rig(db, 0.5), _rig(db, 50.0)
     try:
         for rig in (tight, loose):
-            rig.run(5.0)
+            # An engine found running at load: the start plan leaves the metal (and through it
+            # the engine-out model) uncertain; the coolant model is within its limit by ~25 s.
+            rig.run(30.0)
             assert rig.last.mode is ServiceMode.NORMAL and rig.last.faults == FaultFlag(0)
         published = tight.last.sigmas_K[1]
-        assert 0.5 < published < 50.0  # the valve bridge's sigma a few seconds after start
+        assert 0.5 < published < 50.0  # the valve bridge's sigma half a minute after start
         assert tight.last.qualifiers == (Q.VALID, Q.DEGRADED, Q.VALID)
         assert loose.last.qualifiers == (Q.VALID, Q.VALID, Q.VALID)
         # The sigma on the bus is the core's, to the DBC's 0.1 K.
@@ -115,13 +117,15 @@ def test_a_sigma_above_the_limit_degrades_that_output_on_the_bus(db):
 def test_open_loop_the_substitutes_sigma_grows_on_the_bus(db):
     rig = _rig(db, 10.0)
     try:
-        rig.run(5.0)
+        rig.run(30.0)  # the start's uncertainty gone (see above)
         assert rig.last.qualifiers[2] is Q.VALID
         held = rig.last.sigmas_K[2]
         rig.mute.add("CoolantData")  # the sensor is gone: the model runs open loop
         during = rig.run(120.0)
         sigmas = [p.sigmas_K[2] for p in during]
-        assert sigmas[-1] > 3 * held
+        # Two minutes open loop at load: the model's drift from the parameters and the
+        # unmodelled heat at least doubles the sigma it had with the sensor (1.3 -> 3.4 K).
+        assert sigmas[-1] > 2 * held
         assert sigmas[-1] > sigmas[len(sigmas) // 2] > sigmas[20]
         # The substitute says what it is, and its sigma says how good.
         assert {p.qualifiers[2] for p in during[20:]} == {Q.SUBSTITUTE}

@@ -22,7 +22,6 @@ import zlib
 from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING, BinaryIO
 
-import can
 import numpy as np
 
 from .frames import Frame
@@ -209,6 +208,8 @@ class _PythonCan:
         stats, ids = self._stats, self._ids
         n = 0
         try:
+            import can  # on first use: the CLI's help never pays for python-can
+
             reader = can.BLFReader(io.BytesIO(self._header + container))
             origin = reader.start_timestamp
             for msg in reader:
