@@ -40,6 +40,7 @@ nav:
       - Plausibility and fallback: supervision.md
       - The uncertainty of each output: sigma.md
       - Warm start and the state file: warm-start.md
+      - Start-up, restarts and long runs: startup.md
       - Bad input, files and limits: bad-input.md
   - Thermal and calibration:
       - The model and its physics: model.md

@@ -28,6 +28,7 @@ pytestmark = [
 ]
 
 SRC = Path(__file__).resolve().parents[2] / "src"
+PACKAGED_VEHICLE = SRC / "vtms_ecu" / "vehicles" / "peugeot_3008_hybrid4.toml"
 CHANNEL = "vcan0"
 VEHICLE_S = 75.0
 STEADY = {
@@ -58,9 +59,23 @@ def _vehicle_log(db, path: Path) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
+def _vehicle_file(path: Path) -> Path:
+    """The packaged vehicle with sigma limits ~25 % above the uncalibrated model's own sigma
+    at this point (as in tests/service/test_start_orders.py): what is measured is the start."""
+    text = PACKAGED_VEHICLE.read_text(encoding="utf-8")
+    limits = "[uncertainty.limits_K]\n"
+    head, _, tail = text.partition(limits)
+    _old, _, rest = tail.partition("\n\n")
+    new = "stagnant_coolant = 3.5\nvalve_bridge = 27.0\ncoolant_engine_out_model = 4.0\noil = 4.0"
+    path.write_text(head + limits + new + "\n\n" + rest, encoding="utf-8")
+    return path
+
+
 def _daemon(state: Path, log: Path) -> subprocess.Popen[bytes]:
+    vehicle = _vehicle_file(state.parent / "vehicle.toml")
     cmd = [sys.executable, "-m", "vtms_ecu.cli.main", "run", "--interface", "socketcan",
-           "--channel", CHANNEL, "--state-file", str(state), "--save-period", "1"]  # fmt: skip
+           "--channel", CHANNEL, "--state-file", str(state), "--save-period", "1",
+           "--vehicle", str(vehicle)]  # fmt: skip
     with log.open("wb") as err:  # the child keeps its own descriptor
         return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env=_env())
 

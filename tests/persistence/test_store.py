@@ -124,7 +124,7 @@ def test_unreadable_path_is_reported_not_raised(tmp_path, vehicle):
     path = tmp_path / "state.json"
     path.mkdir()
     out = _load(path, vehicle)
-    assert out.status is LoadStatus.UNREADABLE and path.is_dir()
+    assert out.status is LoadStatus.NOT_A_FILE and path.is_dir()  # kept: not ours to move
 
 
 def test_stale_temporaries_are_removed(tmp_path):

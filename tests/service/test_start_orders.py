@@ -10,6 +10,7 @@ the mode the supervision counts is the mode published.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 
@@ -38,7 +39,19 @@ def db() -> Database:
 
 @pytest.fixture(scope="module")
 def vehicle() -> Vehicle:
-    return load_vehicle()
+    """The reference vehicle with sigma limits an application of a calibrated model might set.
+
+    What is measured here is the start: how fast the uncertainty a start leaves goes. At this
+    point the uncalibrated model's own sigma is ~2.8 K (stagnant), ~22 K (valve bridge) and
+    ~3.3 K (coolant model) for good (docs/sigma.md), above the file's limits (2.5, 10, 1.5 K),
+    so with those nothing would ever be Valid here (the honest answer, see
+    test_with_the_files_own_limits_the_uncalibrated_metal_stays_degraded). The limits below
+    are ~25 % above that floor.
+    """
+    v = load_vehicle()
+    limits = {"stagnant_coolant": 3.5, "valve_bridge": 27.0, "coolant_engine_out_model": 4.0}
+    u = dataclasses.replace(v.uncertainty, limits_K={**v.uncertainty.limits_K, **limits})
+    return dataclasses.replace(v, uncertainty=u)
 
 
 @pytest.fixture
@@ -220,3 +233,16 @@ def test_a_restart_while_driving_resumes_from_the_file(db, vehicle, rigs, tmp_pa
     vb = [abs(a.temps_degC["ValveBridgeTemp"] - b.temps_degC["ValveBridgeTemp"])
           for a, b in zip(after, reference, strict=False)]  # fmt: skip
     assert max(vb[-50:]) < 3.0, vb[::10]
+
+
+def test_with_the_files_own_limits_the_uncalibrated_metal_stays_degraded(db, rigs) -> None:
+    # The packaged file's limits at 2000 rpm, 8 bar: its valve bridge's sigma (~22 K) is above
+    # its 10 K limit however long the start is past: Degraded, with the sigma on the bus.
+    rig = StartRig(db, load_vehicle())
+    rigs.append(rig)
+    published = rig.run(60.0)
+    late = [p for p in published if p.t_s >= 30.0]
+    assert late and all(p.mode is ServiceMode.NORMAL for p in late)
+    assert all(p.qualifiers[1] is Q1 for p in late)
+    sigma = rig.core.status().sigmas_K.valve_bridge
+    assert load_vehicle().uncertainty.limits_K["valve_bridge"] < sigma < 50.0

@@ -45,6 +45,7 @@ from vtms_ecu.model.network import Inputs, Model, State
 from vtms_ecu.model.observer import Observer, hot_state, reinitialise
 from vtms_ecu.model.output_sigma import OutputSigma
 from vtms_ecu.model.params import ENGINE_OUTLET, N_NODES
+from vtms_ecu.model.uncertainty import OUTPUT_NODES as SIGMA_NODES
 from vtms_ecu.persistence.warmstart import StartKind, StartParams, StartPlan, plan_start
 from vtms_ecu.supervision.model_monitor import ModelCheck
 from vtms_ecu.supervision.sigma import NOT_AVAILABLE, OutputConvergence, OutputSigmas, SigmaRule
@@ -535,8 +536,14 @@ class ServiceCore:
 
     @property
     def converged(self) -> OutputConvergence:
-        """Per output: its sigma is within its limit (the supervision's latest verdict)."""
-        return self._supervisor.converged
+        """Per output: the start's uncertainty is gone, i.e. the filter's own 1-sigma of its
+        node (what a start plan or re-initialisation seeded, without the parameters' and the
+        structure's part) is within the output's limit. Being published Valid asks more: the
+        whole sigma within the limit (:attr:`Supervisor.converged`)."""
+        if self._state is None:
+            return self._sigma_rule.within(None)
+        std = self._observer.std_K
+        return self._sigma_rule.within(OutputSigmas(*(float(std[n]) for n in SIGMA_NODES)))
 
     @property
     def output_sigma(self) -> OutputSigmas | None:
