@@ -16,6 +16,8 @@ Fields
     fd              open the bus as CAN FD (the contract frames stay classic 8-byte frames)
     bitrate         nominal bit rate [bit/s]; used by interfaces that set it and by doctor
     dbc             DBC file (default: the packaged contract DBC)
+    inputs          input map: where the inputs come from (a TOML file or a packaged map's
+                    name: vtms_ecu, j1939, obd2; default: vtms_ecu, the contract on ``dbc``)
     vehicle         vehicle file (default: the packaged reference vehicle)
     dt_s            model step [s] (default: the vehicle file's)
     state_file      where the model state is saved for a warm start (none: no persistence)
@@ -61,6 +63,7 @@ class ServiceConfig:
     fd: bool = False
     bitrate: int = 500_000
     dbc: Path | None = None
+    inputs: Path | None = None
     vehicle: Path | None = None
     dt_s: float | None = None
     state_file: Path | None = None
@@ -156,6 +159,7 @@ _PARSERS: dict[str, Callable[[object, str], Any]] = {
     "fd": _bool,
     "bitrate": _int_in(1_000, 10_000_000),
     "dbc": _path,
+    "inputs": _path,
     "vehicle": _path,
     "dt_s": _float_in(0.001, 10.0, "s"),
     "state_file": _path,

@@ -148,7 +148,7 @@ def test_every_rejection_is_dropped_counted_and_the_next_good_frame_recovers(db,
             assert decoded.values["EngineSpeed"] == 800.0 + (data[1] & 0x0F)
         else:
             assert decoded.values == {}
-    counts = {status: decoder.counters["EngineData", status] for status in E2EStatus}
+    counts = {status: decoder.counters["EngineData", status] for status in E2EChecker.statuses}
     assert counts == {
         E2EStatus.INITIAL: 1,
         E2EStatus.OK: 4,

@@ -8,12 +8,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from vtms_ecu.airflow import bmep_from_air_flow
 from vtms_ecu.canio.codec import InputDecoder
 from vtms_ecu.canio.dbc import load_database
 from vtms_ecu.cli.main import main
 from vtms_ecu.errors import DataError
 from vtms_ecu.recordings import read_frames, read_recording, table_frames
-from vtms_ecu.recordings.airflow import bmep_from_air_flow
 from vtms_ecu.vehicle import load_vehicle
 
 

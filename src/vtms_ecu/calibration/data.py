@@ -183,11 +183,16 @@ def sniff_preset(path: Path) -> str:
 
 
 def read_recording(
-    path: str | Path, preset: str | None = None, vehicle: Any = None, **options: float
+    path: str | Path,
+    preset: str | None = None,
+    vehicle: Any = None,
+    inputs: str | Path | None = None,
+    **options: float,
 ) -> Recording:
     """Read a table (CSV/Parquet) through the import presets into a recording.
 
-    `preset` None: CAN logs by their suffix (decoded with the DBC, `calibration.canlog`);
+    `preset` None: CAN logs by their suffix (decoded with the input map `inputs`, default the
+    service's contract, `calibration.canlog`);
     tables by their header: the carobd and KIT Seat Leon OBD logs, else `generic`.
     The OBD presets estimate BMEP through `vehicle` (see `vtms_ecu.recordings`).
     """
@@ -199,7 +204,7 @@ def read_recording(
     from vtms_ecu.calibration.canlog import is_can_log, read_can_log
 
     if preset in (None, "can") and is_can_log(p):
-        return read_can_log([p])
+        return read_can_log([p], inputs=inputs, vehicle=vehicle)
     if preset is None:
         preset = "generic" if p.suffix.lower() in (".parquet", ".pq") else sniff_preset(p)
     df = read_table(p, preset, vehicle, **options)

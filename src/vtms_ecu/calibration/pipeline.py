@@ -111,11 +111,16 @@ def calibrate_files(
     rounds: int = 3,
     quick: bool = False,
     progress: Callable[[str], None] | None = None,
+    inputs: str | Path | None = None,
 ) -> dict[str, Any]:
     vehicle = load_vehicle(vehicle_path)
 
     def read(paths: Sequence[Path]) -> list[Recording]:
-        return [piece for p in paths for piece in split_at_gaps(read_recording(p, preset, vehicle))]
+        return [
+            piece
+            for p in paths
+            for piece in split_at_gaps(read_recording(p, preset, vehicle, inputs))
+        ]
 
     cal = read(data)
     if validate:

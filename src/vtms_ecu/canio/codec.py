@@ -11,7 +11,6 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from types import MappingProxyType
 from typing import NoReturn
 
 from cantools.database import Database, Message
@@ -19,7 +18,9 @@ from cantools.database import Database, Message
 from vtms_ecu.errors import DbcError, VtmsError
 
 from .dbc import INPUT_MESSAGES, counter_signal_name, crc_signal_name, e2e_data_id
-from .e2e import DEFAULT_MAX_DELTA_COUNTER, E2EChecker, E2EProtector, E2EStatus
+from .e2e import DEFAULT_MAX_DELTA_COUNTER, E2EProtector, E2EStatus
+from .mapped import MappedDecoder, MessageSpec, SignalSpec
+from .protection import FrameCheck, P01Spec
 from .si import SI_NAMES, SiValue, si_inputs, to_dbc
 
 __all__ = [
@@ -37,8 +38,6 @@ __all__ = [
 
 #: Mask of an 11-bit standard CAN identifier.
 STANDARD_ID_MASK = 0x7FF
-
-_NO_VALUES: Mapping[str, float] = MappingProxyType({})
 
 
 class EncodeError(VtmsError):
@@ -71,88 +70,69 @@ def _message(db: Database, name: str) -> Message:
         raise DbcError(f"the DBC has no message {name}") from None
 
 
-class _Receiver:
-    """Per-message receive state of :class:`InputDecoder`."""
-
-    __slots__ = ("checker", "counter_signal", "crc_signal", "decode", "keys", "name")
-
-    def __init__(self, message: Message, max_delta_counter: int) -> None:
-        names = {signal.name for signal in message.signals}
-        for header in (crc_signal_name(message.name), counter_signal_name(message.name)):
-            if header not in names:
-                raise DbcError(f"message {message.name} has no E2E header signal {header}")
-        self.name: str = message.name
-        self.checker = E2EChecker(e2e_data_id(message), message.length, max_delta_counter)
-        self.crc_signal = crc_signal_name(message.name)
-        self.counter_signal = counter_signal_name(message.name)
-        self.decode = message.decode_simple
-        # Precomputed counter keys: no tuple is built per frame.
-        self.keys = {status: (message.name, status) for status in E2EStatus}
-
-
 class InputDecoder:
     """Decodes the input messages of the contract (EngineData, VehicleData, CoolantData).
 
-    Frame IDs come from the DBC. One decoder per receiving thread (it holds E2E state).
+    The contract's view of :class:`~vtms_ecu.canio.mapped.MappedDecoder`: every payload signal
+    by its DBC name in DBC units, E2E profile 1 on each message. Frame IDs come from the DBC.
+    One decoder per receiving thread (it holds E2E state).
     """
 
     def __init__(self, db: Database, *, max_delta_counter: int = DEFAULT_MAX_DELTA_COUNTER) -> None:
-        self._by_id: dict[int, _Receiver] = {}
-        self._by_name: dict[str, _Receiver] = {}
+        specs = []
         for name in INPUT_MESSAGES:
             message = _message(db, name)
-            receiver = _Receiver(message, max_delta_counter)
-            self._by_id[message.frame_id] = receiver
-            self._by_name[name] = receiver
-        self._counts: dict[tuple[str, E2EStatus], int] = {
-            key: 0 for receiver in self._by_id.values() for key in receiver.keys.values()
-        }
+            header = (crc_signal_name(name), counter_signal_name(name))
+            names = {signal.name for signal in message.signals}
+            for signal_name in header:
+                if signal_name not in names:
+                    raise DbcError(f"message {name} has no E2E header signal {signal_name}")
+            fields = tuple(
+                SignalSpec(s.name, s.name, float(s.scale), float(s.offset))
+                for s in message.signals
+                if s.name not in header
+            )
+            protection = P01Spec(e2e_data_id(message), max_delta_counter)
+            specs.append(
+                MessageSpec(
+                    name,
+                    message.frame_id,
+                    False,
+                    message.length,
+                    protection,
+                    fields,
+                    cycle_time_ns=int(message.cycle_time or 0) * 1_000_000 or None,
+                )
+            )
+        self._decoder = MappedDecoder(db, tuple(specs))
         #: Live read-only view: frames seen so far by (message name, E2E status).
-        self.counters: Mapping[tuple[str, E2EStatus], int] = MappingProxyType(self._counts)
+        self.counters: Mapping[tuple[str, E2EStatus], int] = self._decoder.counters
 
     @property
     def receive_ids(self) -> tuple[int, ...]:
         """The standard CAN IDs of the input messages, for kernel receive filters."""
-        return tuple(self._by_id)
+        return tuple(sorted(self._decoder.receive_ids() or ()))
 
     def can_filters(self) -> list[dict[str, int | bool]]:
         """Receive filters in python-can's ``can_filters`` format (exact standard IDs)."""
-        return [
-            {"can_id": frame_id, "can_mask": STANDARD_ID_MASK, "extended": False}
-            for frame_id in self._by_id
-        ]
+        return self._decoder.can_filters()
 
-    def checker(self, message_name: str) -> E2EChecker:
+    def checker(self, message_name: str) -> FrameCheck:
         """The E2E checker of one input message."""
-        return self._by_name[message_name].checker
+        return self._decoder.checker(message_name)
 
     def reset(self, message_name: str | None = None) -> None:
         """Forget the E2E counter of one input message (after its timeout) or of all."""
-        receivers = (
-            self._by_name.values() if message_name is None else [self._by_name[message_name]]
-        )
-        for receiver in receivers:
-            receiver.checker.reset()
+        self._decoder.reset(message_name)
 
     def decode(
         self, arbitration_id: int, data: bytes, t_ns: int, is_extended: bool = False
     ) -> Decoded | None:
         """Check and decode one frame; None if it is not an input message. Never raises."""
-        if is_extended:
+        frame = self._decoder.decode(arbitration_id, data, t_ns, is_extended)
+        if frame is None:
             return None
-        receiver = self._by_id.get(arbitration_id)
-        if receiver is None:
-            return None
-        status = receiver.checker.check(data)
-        self._counts[receiver.keys[status]] += 1
-        if not status.usable:
-            return Decoded(receiver.name, t_ns, status, _NO_VALUES)
-        # The length is checked above, so decoding cannot fail; bytes() because cantools
-        # cannot decode every buffer type (a memoryview, for one).
-        values = receiver.decode(bytes(data), False, True, False, False)
-        del values[receiver.crc_signal]
-        del values[receiver.counter_signal]
-        return Decoded(receiver.name, t_ns, status, values)
+        return Decoded(frame.message, t_ns, frame.status, frame.values)  # type: ignore[arg-type]
 
 
 class FrameEncoder:

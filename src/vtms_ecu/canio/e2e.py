@@ -38,6 +38,7 @@ __all__ = [
     "E2EChecker",
     "E2EProtector",
     "E2EStatus",
+    "SequenceCheck",
 ]
 
 #: Largest alive-counter value of profile 1; it wraps from 14 to 0 (15 is never sent).
@@ -75,6 +76,11 @@ class E2EStatus(Enum):
     WRONG_SEQUENCE = ("wrong_sequence", False)
     WRONG_CRC = ("wrong_crc", False)
     WRONG_LENGTH = ("wrong_length", False)
+    # Further verdicts of the other protection profiles (vtms_ecu.canio.protection).
+    WRONG_CHECKSUM = ("wrong_checksum", False)
+    NOT_AUTHENTIC = ("not_authentic", False)
+    REPLAYED = ("replayed", False)
+    DECODE_ERROR = ("decode_error", False)
 
 
 def _check_args(data_id: int, length: int) -> None:
@@ -125,10 +131,65 @@ class E2EProtector:
         self._counter = 0 if counter == COUNTER_MAX else counter + 1
 
 
+class SequenceCheck:
+    """The alive-counter rule of every counter profile here, for a counter ``0..modulo-1``.
+
+    ``classify(counter)`` returns INITIAL (first after start or :meth:`reset`), REPEATED,
+    OK (+1), OK_SOME_LOST (+2..``max_delta``) or WRONG_SEQUENCE (more), and resynchronises on
+    the received counter except after REPEATED.
+    """
+
+    __slots__ = ("_last", "_max_delta", "_modulo")
+
+    def __init__(self, modulo: int, max_delta: int) -> None:
+        if not 1 <= max_delta < modulo:
+            raise ValueError(f"max_delta_counter must be 1..{modulo - 1}, got {max_delta!r}")
+        self._modulo = modulo
+        self._max_delta = max_delta
+        self._last: int | None = None
+
+    @property
+    def last(self) -> int | None:
+        return self._last
+
+    @property
+    def max_delta(self) -> int:
+        return self._max_delta
+
+    def reset(self) -> None:
+        self._last = None
+
+    def classify(self, counter: int) -> E2EStatus:
+        last = self._last
+        if last is None:
+            self._last = counter
+            return E2EStatus.INITIAL
+        delta = (counter - last) % self._modulo
+        if delta == 0:
+            return E2EStatus.REPEATED
+        self._last = counter
+        if delta == 1:
+            return E2EStatus.OK
+        if delta <= self._max_delta:
+            return E2EStatus.OK_SOME_LOST
+        return E2EStatus.WRONG_SEQUENCE
+
+
 class E2EChecker:
     """Receiver side: classifies each frame and keeps the last accepted counter."""
 
-    __slots__ = ("_buffer", "_data_id", "_last_counter", "_length", "_max_delta")
+    __slots__ = ("_buffer", "_data_id", "_length", "_sequence")
+
+    #: The verdicts this checker can give (the receive counters it needs).
+    statuses: tuple[E2EStatus, ...] = (
+        E2EStatus.INITIAL,
+        E2EStatus.OK,
+        E2EStatus.OK_SOME_LOST,
+        E2EStatus.REPEATED,
+        E2EStatus.WRONG_SEQUENCE,
+        E2EStatus.WRONG_CRC,
+        E2EStatus.WRONG_LENGTH,
+    )
 
     def __init__(
         self, data_id: int, length: int, max_delta_counter: int = DEFAULT_MAX_DELTA_COUNTER
@@ -140,8 +201,7 @@ class E2EChecker:
             )
         self._data_id = data_id
         self._length = length
-        self._max_delta = max_delta_counter
-        self._last_counter: int | None = None
+        self._sequence = SequenceCheck(_COUNTER_MODULO, max_delta_counter)
         # autosar-e2e wants a writable buffer; copying into this one avoids an allocation.
         self._buffer = bytearray(length)
 
@@ -151,16 +211,16 @@ class E2EChecker:
 
     @property
     def max_delta_counter(self) -> int:
-        return self._max_delta
+        return self._sequence.max_delta
 
     @property
     def last_counter(self) -> int | None:
         """Counter of the last accepted frame, None before the first one."""
-        return self._last_counter
+        return self._sequence.last
 
     def reset(self) -> None:
         """Forget the last counter: the next good frame is ``INITIAL`` (after a timeout)."""
-        self._last_counter = None
+        self._sequence.reset()
 
     def check(self, payload: bytes) -> E2EStatus:
         """Classify one received payload; never raises on any bytes-like payload."""
@@ -173,16 +233,4 @@ class E2EChecker:
         counter = buffer[_COUNTER_BYTE] & 0x0F
         if counter > COUNTER_MAX:
             return E2EStatus.WRONG_SEQUENCE
-        last = self._last_counter
-        if last is None:
-            self._last_counter = counter
-            return E2EStatus.INITIAL
-        delta = (counter - last) % _COUNTER_MODULO
-        if delta == 0:
-            return E2EStatus.REPEATED
-        self._last_counter = counter
-        if delta == 1:
-            return E2EStatus.OK
-        if delta <= self._max_delta:
-            return E2EStatus.OK_SOME_LOST
-        return E2EStatus.WRONG_SEQUENCE
+        return self._sequence.classify(counter)

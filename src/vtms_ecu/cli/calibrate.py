@@ -24,6 +24,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="measured channels to fit (default: every one the data have)",
     )
     p.add_argument("--preset", default=None, help="import preset of the recordings (default: auto)")
+    p.add_argument(
+        "--inputs",
+        help="input map for recordings that are CAN logs (a TOML file or a packaged map's name;"
+        " default: the service's contract)",
+    )
     p.add_argument("--dt", type=float, default=2.0, help="model step of the fits [s]")
     p.add_argument(
         "--holdout",
@@ -95,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
             rounds=args.rounds,
             quick=args.quick,
             progress=progress,
+            inputs=args.inputs,
         )
     finally:
         for bar in bars:

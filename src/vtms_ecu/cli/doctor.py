@@ -8,7 +8,7 @@ still runs and prints its line, so one run shows everything that is wrong):
     3  the CAN interface does not exist, or is not a CAN interface
     4  the CAN interface is down or unusable: not up, no carrier (bus-off), a bit rate other
        than the configured one, or the bus cannot be opened
-    5  the DBC file does not load or breaks the contract
+    5  the DBC file does not load or breaks the contract, or the input map does not fit its DBC
     6  the vehicle file does not load
     7  the state directory is missing or not writable, or the state file is unreadable
     8  the clock is not sane: wall clock before 2024 or after 2100, behind the state file's
@@ -86,6 +86,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     )
     add_config_file_option(p)
     add_set_option(p, "a command-line value for FIELD (repeatable), as `config show --set`")
+    p.add_argument("--inputs", help="input map to check (same as --set inputs=MAP)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.set_defaults(run=run)
 
@@ -224,6 +225,34 @@ def check_dbc(config: ServiceConfig) -> Check:
     return _ok("dbc", f"{path}: {len(db.messages)} messages, contract fulfilled")
 
 
+def check_inputs(config: ServiceConfig) -> Check:
+    """The input map against its DBC (and the contract DBC when it names none)."""
+    from vtms_ecu.canio.dbc import load_database
+    from vtms_ecu.inputmap import load_input_map
+    from vtms_ecu.vehicle import load_vehicle
+
+    try:
+        db = load_database(config.dbc)
+    except VtmsError:
+        return _warn("inputs", "not checked: the contract DBC does not load")
+    try:
+        torque = load_vehicle(config.vehicle).engine.max_torque_Nm
+    except VtmsError:
+        torque = None
+    try:
+        m = load_input_map(config.inputs, db, vehicle_max_torque_Nm=torque)
+    except VtmsError as exc:
+        return _fail("inputs", str(exc), EXIT_DBC)
+    profiles = sorted({x.protection.profile for x in m.messages})
+    where = m.dbc_path if m.dbc_path is not None else "the contract DBC"
+    polled = f", {len(m.obd.pids)} polled PIDs" if m.obd is not None else ""  # type: ignore[attr-defined]
+    return _ok(
+        "inputs",
+        f"{m.source}: {len(m.messages)} messages of {where}{polled}; "
+        f"protection {', '.join(profiles) or 'none'}",
+    )
+
+
 def check_vehicle(config: ServiceConfig) -> Check:
     from vtms_ecu.vehicle import load_vehicle
 
@@ -333,6 +362,7 @@ def run_checks(config: ServiceConfig) -> list[Check]:
     return [
         *check_interface(config),
         check_dbc(config),
+        check_inputs(config),
         check_vehicle(config),
         check_state_dir(config),
         *check_clock(config),
@@ -349,7 +379,10 @@ def run(args: argparse.Namespace) -> int:
 
     import_can_lean()  # python-can without its MF4 extras: doctor loads what the daemon loads
     try:
-        config = load_config(args.config, cli=parse_overrides(args.set))
+        overrides = parse_overrides(args.set)
+        if args.inputs:
+            overrides["inputs"] = args.inputs
+        config = load_config(args.config, cli=overrides)
     except VtmsError as exc:
         checks = [_fail("config", str(exc), EXIT_CONFIG)]
     else:

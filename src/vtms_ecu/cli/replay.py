@@ -20,6 +20,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--config", help="service configuration TOML (dbc, vehicle, dt_s)")
     p.add_argument("--vehicle", help="vehicle file (overrides the configuration)")
     p.add_argument("--dbc", help="DBC file (overrides the configuration)")
+    p.add_argument(
+        "--inputs",
+        help="input map the logs are decoded with (TOML file or packaged map: vtms_ecu, j1939,"
+        " obd2; overrides the configuration)",
+    )
     p.add_argument("--state-file", help="start from this stored model state")
     p.add_argument("--out", help="results table: .parquet or .csv (one row per publish tick)")
     p.add_argument("--plot", help="write a plot of the results (PNG)")
@@ -50,7 +55,12 @@ def run(args: argparse.Namespace) -> int:
     from vtms_ecu.replay.report import plot_result, summary_lines, write_table
     from vtms_ecu.service.core import ServiceCore
 
-    cli = {"vehicle": args.vehicle, "dbc": args.dbc, "state_file": args.state_file}
+    cli = {
+        "vehicle": args.vehicle,
+        "dbc": args.dbc,
+        "inputs": args.inputs,
+        "state_file": args.state_file,
+    }
     config = load_config(args.config, cli=cli)
     core = ServiceCore.from_config(config)
     if config.state_file is not None:

@@ -22,6 +22,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     add_bus_arguments(p)
     p.add_argument("--config", type=Path, help="TOML configuration file")
     p.add_argument("--dbc", help="DBC file (default: the packaged contract)")
+    p.add_argument(
+        "--inputs",
+        help="input map: where the inputs come from (TOML file or packaged map: vtms_ecu,"
+        " j1939, obd2; default: vtms_ecu)",
+    )
     p.add_argument("--vehicle", help="vehicle file (default: the packaged reference vehicle)")
     p.add_argument("--dt", dest="dt_s", type=float, help="model step [s] (default: vehicle's)")
     p.add_argument(
@@ -81,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
         "fd": args.fd,
         "bitrate": args.bitrate,
         "dbc": args.dbc,
+        "inputs": args.inputs,
         "vehicle": args.vehicle,
         "dt_s": args.dt_s,
         "log_level": args.service_log_level,

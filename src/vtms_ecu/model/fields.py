@@ -40,6 +40,10 @@ class Table:
     def has(self, key: str) -> bool:
         return key in self._data
 
+    def keys(self) -> list[str]:
+        """The keys of the table, in file order."""
+        return list(self._data)
+
     def raw(self, key: str) -> object:
         if key not in self._data:
             raise ConfigError(f"{self.path(key)}: missing")

@@ -29,10 +29,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from vtms_ecu.airflow import air_flow_from_load, bmep_from_air_flow
 from vtms_ecu.errors import DataError
 from vtms_ecu.vehicle import Vehicle
-
-from .airflow import air_flow_from_load, bmep_from_air_flow
 
 __all__ = ["GENERIC_COLUMNS", "OPTIONAL_COLUMNS", "PRESETS", "read_recording"]
 
@@ -287,8 +286,8 @@ def read_recording(
 ) -> pd.DataFrame:
     """Read a measured table into the generic column form (see the module docstring).
 
-    ``vehicle`` is needed by the OBD presets (BMEP from air flow, :mod:`.airflow`). Options:
-    ``ambient_degC`` (carobd, default 27), ``excess_air_ratio`` (lambda; default 1 petrol,
+    ``vehicle`` is needed by the OBD presets (BMEP from air flow, :mod:`vtms_ecu.airflow`).
+    Options: ``ambient_degC`` (carobd, default 27), ``excess_air_ratio`` (lambda; default 1 petrol,
     2 diesel). Raises DataError for an unreadable file, missing columns or no usable rows.
     """
     try:

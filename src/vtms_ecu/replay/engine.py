@@ -27,6 +27,7 @@ import pandas as pd
 
 from vtms_ecu.canio.dbc import CONTRACT_SIGNALS, INPUT_MESSAGES, OUTPUT_MESSAGES
 from vtms_ecu.canio.faults import FaultFlag
+from vtms_ecu.canio.si import to_dbc
 from vtms_ecu.errors import DataError
 from vtms_ecu.recordings.frames import Frame
 from vtms_ecu.recordings.logformats import ReadStats, read_frames
@@ -94,7 +95,7 @@ def replay(
         origin_ns = origin
     else:
         raise ValueError(f"origin: {origin!r} is not 'auto', 'first-frame' or ns")
-    frames = read_frames(paths, frozenset(core.receive_ids), stats)
+    frames = read_frames(paths, core.receive_ids, stats)
     return replay_frames(frames, core, origin_ns=origin_ns, progress=progress, stats=stats)
 
 
@@ -111,15 +112,15 @@ def replay_frames(
     stats = stats if stats is not None else ReadStats()
     db = core.db
     decoders = {}
-    for name in (*INPUT_MESSAGES, *OUTPUT_MESSAGES):
+    for name in OUTPUT_MESSAGES:
         message = db.get_message_by_name(name)
         decoders[message.frame_id] = (name, message.decode_simple)  # type: ignore[assignment]
-    input_ids = frozenset(core.receive_ids)
+    input_ids = core.receive_ids
     out_index = {name: i for i, name in enumerate(RESULT_OUTPUTS)}
     in_index = {name: i for i, name in enumerate(RESULT_INPUTS)}
-    latest_used: dict[int, bytes] = {}  # input ID -> payload of its latest used frame
+    latest = core.latest_inputs  # live: the latest used value of each input, SI
     decoded_inputs = np.full(len(RESULT_INPUTS), np.nan)
-    decoded_from: dict[int, bytes] = {}
+    used = [False]  # an input frame was used since the last result row
     rows_t: list[int] = []
     rows_out: list[list[float]] = []
     rows_in: list[np.ndarray] = []
@@ -151,13 +152,12 @@ def replay_frames(
                 i = out_index.get(signal)
                 if i is not None:
                     row[i] = value
-        for frame_id, payload in latest_used.items():
-            if decoded_from.get(frame_id) is not payload:
-                decoded_from[frame_id] = payload
-                for signal, value in decoded(frame_id, payload).items():
-                    i = in_index.get(signal)
-                    if i is not None:
-                        decoded_inputs[i] = value
+        if used[0]:
+            used[0] = False
+            # The inputs in the contract's DBC units, whatever the input map read them from.
+            for signals in to_dbc(latest).values():
+                for signal, value in signals.items():
+                    decoded_inputs[in_index[signal]] = value
         rows_t.append(t_ns)
         rows_out.append(row)
         rows_in.append(decoded_inputs.copy())
@@ -169,7 +169,7 @@ def replay_frames(
     perf = time.thread_time
     t_rx = t_tick = t_pub = 0.0
     for frame in frames:
-        if frame.arbitration_id not in input_ids:
+        if input_ids is not None and frame.arbitration_id not in input_ids:
             continue  # the daemon's receive filter
         t_ns = frame.t_ns
         if next_ns is None:
@@ -190,10 +190,11 @@ def replay_frames(
                 progress((next_ns - origin_ns) / _NS)  # type: ignore[operator]
         t0 = perf()
         if on_data(frame.arbitration_id, frame.data, t_ns, frame.is_extended):
-            latest_used[frame.arbitration_id] = frame.data
+            used[0] = True
         t_rx += perf() - t0
     if next_ns is None:
-        raise DataError(f"no input frames ({', '.join(INPUT_MESSAGES)}) to replay")
+        names = ", ".join(m.name for m in core.input_map.messages) or "polled PIDs"
+        raise DataError(f"no input frames ({names}) to replay")
     out = tick(next_ns)
     publish(next_ns, out)
     ticks += 1

@@ -20,21 +20,23 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from types import MappingProxyType
 
 import can
 import numpy as np
 from cantools.database import Database
 
-from vtms_ecu.canio.dbc import INPUT_MESSAGES, cycle_time_ns, load_database
+from vtms_ecu.canio.dbc import load_database
 from vtms_ecu.canio.faults import FaultFlag, Qualifier, ServiceMode
 from vtms_ecu.canio.units import K_to_degc
 from vtms_ecu.config import ServiceConfig
 from vtms_ecu.errors import ConfigError
+from vtms_ecu.inputmap import InputMap, load_input_map
 from vtms_ecu.model.network import Inputs, Model, State
 from vtms_ecu.model.observer import Observer, hot_state, reinitialise
 from vtms_ecu.model.params import ENGINE_OUTLET, N_NODES
+from vtms_ecu.supervision.inputs import InputSource
 from vtms_ecu.supervision.model_monitor import ModelCheck
 from vtms_ecu.supervision.supervisor import (
     Qualifiers,
@@ -44,7 +46,7 @@ from vtms_ecu.supervision.supervisor import (
 )
 from vtms_ecu.vehicle import Vehicle, load_vehicle
 
-from .inputs import RECEIVE_COUNTERS, Receiver, si_limits
+from .inputs import Receiver, si_limits
 from .logfmt import RateLimiter
 from .outputs import OUTPUT_NODES, OutputFrames
 from .status import CoreSnapshot, CoreStatus, StartHook
@@ -79,7 +81,9 @@ class ServiceCore:
 
     Build it with :meth:`from_config` or from loaded parts. ``period_ns`` is the tick period
     (the model step); ticks may come later than their period (the step then covers the whole
-    time since the previous tick), never earlier in time than the previous one.
+    time since the previous tick), never earlier in time than the previous one. ``inputs``
+    says where the inputs come from (default: the contract's map on ``db``); the outputs
+    always go out as ``db`` says.
     """
 
     def __init__(
@@ -89,9 +93,13 @@ class ServiceCore:
         *,
         dt_s: float | None = None,
         supervision: SupervisionParams | None = None,
+        inputs: InputMap | None = None,
     ) -> None:
         self.db = db
         self.vehicle = vehicle
+        if inputs is None:
+            inputs = load_input_map(None, db, vehicle_max_torque_Nm=vehicle.engine.max_torque_Nm)
+        self.input_map = inputs
         dt = vehicle.dt_s if dt_s is None else dt_s
         if not (math.isfinite(dt) and dt > 0):
             raise ConfigError(f"dt_s: {dt!r} is not a positive number of seconds")
@@ -99,30 +107,39 @@ class ServiceCore:
         self.dt_s = self.period_ns / _NS
         self._model = Model(vehicle.thermal)
         self._observer = Observer(self._model)  # state correction from the coolant sensor
-        cycle_ns = {name: cycle_time_ns(db, name) for name in INPUT_MESSAGES}
         self._supervision_params = supervision or supervision_params_for(vehicle)
         self._supervisor = Supervisor(
-            cycle_times_ns=cycle_ns,
-            limits=si_limits(db),
+            cycle_times_ns={},
+            limits=si_limits(inputs),
             params=self._supervision_params,
+            sources=input_sources(inputs),
+            constants={
+                spec.quantity: spec.constant
+                for spec in inputs.inputs.values()
+                if spec.via == "constant"
+            },
         )
         self._outputs = OutputFrames(db, self.period_ns)
-        self._count: dict[str, int] = {
-            key: 0
-            for key in (
-                *RECEIVE_COUNTERS,
-                "tick.count",
-                "tick.deadline_missed",
-                "model.steps",
-                "model.start",
-                "model.reinit",
-                "tx.encode_error",
-                *self._outputs.counter_keys,
-            )
-        }
         self._limiter = RateLimiter(_log)
-        self._receiver = Receiver(db, self._supervisor, self._count, self._limiter)
+        self._count: dict[str, int] = {}
+        self._receiver = Receiver(inputs, vehicle, self._supervisor, self._count, self._limiter)
+        self._count.update(
+            dict.fromkeys(
+                (
+                    *self._receiver.counter_keys,
+                    "tick.count",
+                    "tick.deadline_missed",
+                    "model.steps",
+                    "model.start",
+                    "model.reinit",
+                    "tx.encode_error",
+                    *self._outputs.counter_keys,
+                ),
+                0,
+            )
+        )
         self._decoder = self._receiver.decoder
+        self._latest = MappingProxyType(self._receiver.latest)
         self._state: State | None = None
         self._restored: State | None = None
         self._last_tick_ns: int | None = None
@@ -134,14 +151,20 @@ class ServiceCore:
 
     @classmethod
     def from_config(cls, config: ServiceConfig) -> ServiceCore:
-        """Load the DBC and the vehicle named by ``config`` (packaged ones by default)."""
-        return cls(load_database(config.dbc), load_vehicle(config.vehicle), dt_s=config.dt_s)
+        """Load the DBC, the vehicle and the input map named by ``config`` (packaged ones by
+        default)."""
+        db = load_database(config.dbc)
+        vehicle = load_vehicle(config.vehicle)
+        inputs = load_input_map(
+            config.inputs, db, vehicle_max_torque_Nm=vehicle.engine.max_torque_Nm
+        )
+        return cls(db, vehicle, dt_s=config.dt_s, inputs=inputs)
 
     # ------------------------------------------------------------------ inputs
     @property
-    def receive_ids(self) -> tuple[int, ...]:
-        """The CAN IDs of the input messages."""
-        return self._decoder.receive_ids
+    def receive_ids(self) -> frozenset[int] | None:
+        """The CAN IDs of the input messages; None when too many to list (J1939 wildcards)."""
+        return self._decoder.receive_ids()
 
     def can_filters(self) -> list[dict[str, int | bool]]:
         """Kernel receive filters for the input IDs only (python-can ``can_filters``)."""
@@ -150,6 +173,11 @@ class ServiceCore:
     def on_frame(self, msg: can.Message, t_ns: int) -> bool:
         """Account for one received frame at ``t_ns``; True if its values were used."""
         return self._receiver.on_frame(msg, t_ns)
+
+    @property
+    def latest_inputs(self) -> Mapping[str, object]:
+        """Live view: the latest used value of each model input (SI; NaN: not available)."""
+        return self._latest
 
     def on_data(
         self, arbitration_id: int, data: bytes | bytearray, t_ns: int, is_extended: bool = False
@@ -370,6 +398,16 @@ class ServiceCore:
                 }
             ),
         )
+
+
+def input_sources(input_map: InputMap) -> dict[str, InputSource]:
+    """The supervision's sources for an input map: its messages, with their cycle times."""
+    messages = {m.name: m for m in input_map.messages}
+    sources = {}
+    for name, inputs in input_map.sources().items():
+        m = messages[name]
+        sources[name] = InputSource(inputs, m.cycle_time_ns, m.timeout_ns)
+    return sources
 
 
 def drive_frames(

@@ -1,27 +1,33 @@
 """The received frames of :class:`~vtms_ecu.service.core.ServiceCore`.
 
-Per frame: E2E check and decode (:class:`~vtms_ecu.canio.codec.InputDecoder`), SI conversion,
-then the supervisor's verdict. Nothing here raises on a payload: every frame is counted, a
-rejected frame or an implausible signal is logged rate-limited (by the frame's time).
+Per frame: the input map's decoder (:class:`~vtms_ecu.canio.mapped.MappedDecoder`: protection
+verdict, cantools decoding, SI units), its small expressions (:mod:`.derive`), then the
+supervisor's verdict. Nothing here raises on a payload: every frame is counted, a rejected
+frame, an implausible or a missing ("not available") signal is logged rate-limited (by the
+frame's time).
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import MutableMapping
+import math
+from collections.abc import Mapping, MutableMapping
+from dataclasses import dataclass
 
 import can
-from cantools.database import Database
 
-from vtms_ecu.canio.codec import InputDecoder, si_inputs
-from vtms_ecu.canio.dbc import INPUT_MESSAGES
-from vtms_ecu.supervision.supervisor import INPUT_SIGNALS, Supervisor
+from vtms_ecu.canio.mapped import MappedDecoder
+from vtms_ecu.inputmap import InputMap
+from vtms_ecu.supervision.inputs import INPUT_GROUP
+from vtms_ecu.supervision.supervisor import Supervisor
+from vtms_ecu.vehicle import Vehicle
 
+from .derive import Derivation
 from .logfmt import RateLimiter
 
-__all__ = ["RECEIVE_COUNTERS", "Receiver", "si_limits"]
+__all__ = ["RECEIVE_COUNTERS", "MappedInputs", "Receiver", "SourceValues", "si_limits"]
 
-#: The counters that :class:`Receiver` keeps, in the order the core lists them.
+#: The counters that every :class:`Receiver` keeps (per message ones come on top).
 RECEIVE_COUNTERS: tuple[str, ...] = (
     "rx.total",
     "rx.used",
@@ -29,27 +35,90 @@ RECEIVE_COUNTERS: tuple[str, ...] = (
     "rx.not_input",
     "rx.error_frame",
     "rx.remote_frame",
-    *(f"rx.{m}.implausible" for m in INPUT_MESSAGES),
 )
+
+
+@dataclass(frozen=True, slots=True)
+class SourceValues:
+    """What one source (a message, a polled PID) delivered: model inputs in SI, if usable."""
+
+    source: str
+    t_ns: int
+    usable: bool
+    values: Mapping[str, object]
+    missing: tuple[str, ...] = ()
+    status: str = "ok"
+
+
+class MappedInputs:
+    """The input map's frame path without supervision: decoder, expressions (and polling).
+
+    :meth:`on_data` gives the sources a frame delivered (None: not an input frame). The
+    service's :class:`Receiver` and the calibration's CAN-log reader share it.
+    """
+
+    def __init__(self, input_map: InputMap, vehicle: Vehicle) -> None:
+        self.input_map = input_map
+        self.decoder = MappedDecoder(input_map.db, input_map.messages)
+        self._derive = Derivation(input_map, vehicle)
+        self._derive_needed = self._derive.needed
+
+    def receive_ids(self) -> frozenset[int] | None:
+        return self.decoder.receive_ids()
+
+    def can_filters(self) -> list[dict[str, int | bool]]:
+        return self.decoder.can_filters()
+
+    def on_data(
+        self, arbitration_id: int, data: bytes | bytearray, t_ns: int, is_extended: bool = False
+    ) -> list[SourceValues] | None:
+        decoded = self.decoder.decode(arbitration_id, data, t_ns, is_extended)
+        if decoded is None:
+            return None
+        usable = decoded.status.usable
+        values = decoded.values
+        if usable and self._derive_needed:
+            values = self._derive(values)
+        return [
+            SourceValues(
+                decoded.message, t_ns, usable, values, decoded.missing, decoded.status.value
+            )
+        ]
 
 
 class Receiver:
     """Frames in: decode, check, hand the SI values to ``supervisor``; counts in ``count``
-    (which holds every key of :data:`RECEIVE_COUNTERS`)."""
+    (which holds every key of :attr:`counter_keys`)."""
 
     def __init__(
         self,
-        db: Database,
+        input_map: InputMap,
+        vehicle: Vehicle,
         supervisor: Supervisor,
         count: MutableMapping[str, int],
         limiter: RateLimiter,
     ) -> None:
-        self.decoder = InputDecoder(db)
+        self.inputs = MappedInputs(input_map, vehicle)
+        self.decoder = self.inputs.decoder
         self._supervisor = supervisor
         self._count = count
         self._limiter = limiter
-        #: Time of the last used frame of each input message [ns]; None: never.
-        self.last_used_ns: dict[str, int | None] = dict.fromkeys(INPUT_MESSAGES)
+        names = (*self.decoder.message_names, *input_map.sources())
+        self._implausible = {name: f"rx.{name}.implausible" for name in dict.fromkeys(names)}
+        # Only sources that can lack a value (J1939 fields) count "not available".
+        self._missing = {
+            m.name: f"rx.{m.name}.not_available"
+            for m in input_map.messages
+            if any(f.missing_from_raw is not None for f in m.signals)
+        }
+        #: Time of the last used frame of each input source [ns]; None: never.
+        self.last_used_ns: dict[str, int | None] = dict.fromkeys(input_map.sources())
+        #: The latest used value of each model input (SI), for replay's result table.
+        self.latest: dict[str, object] = {}
+
+    @property
+    def counter_keys(self) -> tuple[str, ...]:
+        return (*RECEIVE_COUNTERS, *self._implausible.values(), *self._missing.values())
 
     def on_frame(self, msg: can.Message, t_ns: int) -> bool:
         """Account for one received frame at ``t_ns``; True if its values were used."""
@@ -67,28 +136,49 @@ class Receiver:
         """:meth:`on_frame` for a bare (ID, payload); never raises on any payload."""
         count = self._count
         count["rx.total"] += 1
-        decoded = self.decoder.decode(arbitration_id, data, t_ns, is_extended)
-        if decoded is None:
+        delivered = self.inputs.on_data(arbitration_id, data, t_ns, is_extended)
+        if delivered is None:
             count["rx.not_input"] += 1
             return False
-        name = decoded.message
-        if not decoded.status.usable:
+        used = False
+        for values in delivered:
+            used = self.on_values(values) or used
+        return used
+
+    def on_values(self, delivered: SourceValues) -> bool:
+        """One source's model inputs into the supervision; True if they were used."""
+        count = self._count
+        name, t_ns = delivered.source, delivered.t_ns
+        if not delivered.usable:
             count["rx.rejected"] += 1
             self._supervisor.on_frame(name, t_ns, False, {})
             self._limiter.log(
                 logging.WARNING,
-                (name, decoded.status),
+                (name, delivered.status),
                 t_ns,
                 "frame_rejected",
                 message=name,
-                status=decoded.status.value,
+                status=delivered.status,
             )
             return False
-        verdict = self._supervisor.on_frame(name, t_ns, True, si_inputs(decoded.values))
+        si = delivered.values
+        verdict = self._supervisor.on_frame(name, t_ns, True, si)  # type: ignore[arg-type]
         count["rx.used"] += 1
-        self.last_used_ns[name] = t_ns
+        if name in self.last_used_ns:
+            self.last_used_ns[name] = t_ns
+            self.latest.update(si)
+        if delivered.missing:
+            count[self._missing[name]] += 1  # only sources in _missing have missing values
+            self._limiter.log(
+                logging.WARNING,
+                (name, "not_available"),
+                t_ns,
+                "signal_not_available",
+                message=name,
+                signals=",".join(delivered.missing),
+            )
         if verdict.rejected_signals:
-            count[f"rx.{name}.implausible"] += 1
+            count[self._implausible[name]] += 1
             self._limiter.log(
                 logging.WARNING,
                 (name, "implausible"),
@@ -100,20 +190,24 @@ class Receiver:
         return True
 
 
-def si_limits(db: Database) -> dict[str, tuple[float, float]]:
-    """The DBC's physical range of each input signal, in SI units."""
+def si_limits(input_map: InputMap) -> dict[str, tuple[float, float]]:
+    """The DBC's physical range of each input the map takes straight from a signal, in SI."""
     limits: dict[str, tuple[float, float]] = {}
-    wanted = {name for names in INPUT_SIGNALS.values() for name in names}
-    for message_name in INPUT_MESSAGES:
-        for signal in db.get_message_by_name(message_name).signals:
-            lo = si_inputs({signal.name: signal.minimum})
-            hi = si_inputs({signal.name: signal.maximum})
-            for si_name, lo_value in lo.items():
-                hi_value = hi[si_name]
-                if si_name in wanted and _is_number(lo_value) and _is_number(hi_value):
-                    limits[si_name] = (float(lo_value), float(hi_value))
+    for message in input_map.messages:
+        dbc_message = input_map.db.get_message_by_name(message.name)
+        for field in message.signals:
+            if field.boolean or field.quantity not in _MODEL_INPUTS:
+                continue
+            signal = dbc_message.get_signal_by_name(field.signal)
+            if signal.minimum is None or signal.maximum is None:
+                continue
+            bounds = sorted(
+                float(x) * field.si_factor + field.si_offset
+                for x in (signal.minimum, signal.maximum)
+            )
+            if all(math.isfinite(b) for b in bounds):
+                limits[field.quantity] = (bounds[0], bounds[1])
     return limits
 
 
-def _is_number(value: object) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
+_MODEL_INPUTS = frozenset(INPUT_GROUP) - {"engine_running"}

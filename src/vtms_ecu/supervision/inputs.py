@@ -8,6 +8,7 @@ rate limits say how fast it can move. Every threshold is a field of
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TypeGuard
 
@@ -20,14 +21,17 @@ __all__ = [
     "COOLANT_DATA_FAULTS",
     "COOLANT_SENSOR_FAULTS",
     "ENGINE_FAULTS",
+    "INPUT_GROUP",
     "INPUT_SIGNALS",
     "PHYSICAL_LIMITS",
     "RANGE_FAULT",
     "RATE_LIMITS",
     "VEHICLE_SPEED_FAULTS",
     "CombinationCheck",
+    "InputSource",
     "SiValue",
     "SupervisionParams",
+    "contract_sources",
     "is_number",
 ]
 
@@ -39,6 +43,42 @@ INPUT_SIGNALS: dict[str, tuple[str, ...]] = {
     "VehicleData": ("vehicle_speed_m_s", "temp_ambient_K"),
     "CoolantData": ("temp_coolant_engine_out_K", "coolant_pump_duty", "fan_duty"),
 }
+
+#: The input group of each SI input. A group's TIMEOUT and E2E bits are set by the sources
+#: (messages, polled PIDs) that carry one of its inputs: the three groups are the three input
+#: messages of the contract, and a user's input map may spread a group over several sources.
+INPUT_GROUP: dict[str, str] = {
+    "engine_speed_rad_s": "EngineData",
+    "bmep_Pa": "EngineData",
+    "engine_running": "EngineData",
+    "vehicle_speed_m_s": "VehicleData",
+    "temp_ambient_K": "VehicleData",
+    "temp_coolant_engine_out_K": "CoolantData",
+    "coolant_pump_duty": "CoolantData",
+    "fan_duty": "CoolantData",
+}
+
+
+@dataclass(frozen=True)
+class InputSource:
+    """One source of inputs (a message, a polled PID): the SI inputs it carries and its timeout,
+    ``timeout_ns`` if given, else ``timeout_cycles`` times ``cycle_time_ns``."""
+
+    inputs: tuple[str, ...]
+    cycle_time_ns: int | None = None
+    timeout_ns: int | None = None
+
+
+def contract_sources(cycle_times_ns: Mapping[str, int]) -> dict[str, InputSource]:
+    """The sources of the contract: its three input messages at their cycle times."""
+    missing = sorted(set(INPUT_SIGNALS) - set(cycle_times_ns))
+    if missing:
+        raise ValueError(f"no cycle time for input messages {missing}")
+    return {
+        name: InputSource(inputs, cycle_time_ns=cycle_times_ns[name])
+        for name, inputs in INPUT_SIGNALS.items()
+    }
+
 
 #: The fault bit a value outside its range or rate sets; signals without a bit only degrade.
 RANGE_FAULT: dict[str, FaultFlag] = {

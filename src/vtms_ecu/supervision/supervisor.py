@@ -8,13 +8,18 @@ time comes in as ``t_ns``; nothing here reads a clock, logs or touches a bus.
 
 Rules (the fallback table in the README lists them with their detection times):
 
-* **timeout**: a message whose last usable frame is older than ``timeout_cycles`` times its
-  ``GenMsgCycleTime`` (counted from the first tick while it never came) sets its TIMEOUT bit;
-  the next usable frame clears it. :attr:`TickVerdict.timed_out` lists the messages that timed
-  out at this tick, so that the caller resets their E2E counter state.
-* **E2E**: a debounce counter per message goes up by one per rejected frame (CRC, counter,
-  length) and down by one per accepted frame; the E2E bit is set at ``e2e_fault_after`` and
-  cleared back at zero. A rejected frame's values are never used.
+* **sources**: the inputs come from sources (:class:`~vtms_ecu.supervision.inputs.InputSource`:
+  the contract's three input messages, or what a user's input map names: messages, polled
+  PIDs). Each input belongs to a group (:data:`~vtms_ecu.supervision.inputs.INPUT_GROUP`:
+  EngineData, VehicleData, CoolantData); a source's timeout and E2E faults set the bits of the
+  groups of its inputs, and make only its own inputs unusable.
+* **timeout**: a source whose last usable frame is older than its timeout (``timeout_cycles``
+  times its cycle time unless the source gives one; counted from the first tick while it never
+  came) sets its TIMEOUT bit; the next usable frame clears it. :attr:`TickVerdict.timed_out`
+  lists the sources that timed out at this tick, so that the caller resets their counters.
+* **E2E**: a debounce counter per source goes up by one per rejected frame (CRC, counter,
+  length, checksum, MAC) and down by one per accepted frame; the E2E bit is set at
+  ``e2e_fault_after`` and cleared back at zero. A rejected frame's values are never used.
 * **range**: a value outside the DBC range or its physical limits is not used and sets the
   signal's IMPLAUSIBLE bit (``CoolantSensorFault`` for the sensor) until an in-range value comes.
 * **rate**: a value that moved faster than its :class:`~vtms_ecu.supervision.checks.RateLimit`
@@ -54,12 +59,15 @@ from vtms_ecu.supervision.inputs import (
     COOLANT_DATA_FAULTS,
     COOLANT_SENSOR_FAULTS,
     ENGINE_FAULTS,
+    INPUT_GROUP,
     INPUT_SIGNALS,
     RANGE_FAULT,
     VEHICLE_SPEED_FAULTS,
     CombinationCheck,
+    InputSource,
     SiValue,
     SupervisionParams,
+    contract_sources,
     is_number,
 )
 from vtms_ecu.supervision.model_monitor import ModelCheck, ModelMonitor
@@ -92,19 +100,25 @@ _NOT_BLOCKING_INIT = (
     | FaultFlag.MODEL_DIVERGENCE
 )
 _NS = 1_000_000_000
-_TIMEOUT_BIT = {name: bit.value for name, bit in TIMEOUT_FAULT.items()}
-_E2E_BIT = {name: bit.value for name, bit in E2E_FAULT.items()}
 _RANGE_BIT = {name: bit.value for name, bit in RANGE_FAULT.items()}
-_ENGINE = ENGINE_FAULTS.value
-_VEHICLE_SPEED = VEHICLE_SPEED_FAULTS.value
-_AMBIENT = AMBIENT_FAULTS.value
-_COOLANT_DATA = COOLANT_DATA_FAULTS.value
-_COOLANT_SENSOR = COOLANT_SENSOR_FAULTS.value
+_SOURCE_BITS = (TIMEOUT_FAULT["EngineData"] | E2E_FAULT["EngineData"]).value | (
+    TIMEOUT_FAULT["VehicleData"] | E2E_FAULT["VehicleData"] | COOLANT_DATA_FAULTS
+).value
+# What else, besides its own source's timeout and E2E faults, keeps an input out.
+_ENGINE = ENGINE_FAULTS.value & ~_SOURCE_BITS
+_VEHICLE_SPEED = VEHICLE_SPEED_FAULTS.value & ~_SOURCE_BITS
+_AMBIENT = AMBIENT_FAULTS.value & ~_SOURCE_BITS
+_COOLANT_DATA = COOLANT_DATA_FAULTS.value & ~_SOURCE_BITS
+_COOLANT_SENSOR = COOLANT_SENSOR_FAULTS.value & ~_SOURCE_BITS
+_ENGINE_INPUTS = frozenset(("engine_speed_rad_s", "bmep_Pa", "engine_running"))
 
 
 @dataclass
 class _Message:
     timeout_ns: int
+    timeout_bits: int = 0  # the TIMEOUT bits of the groups of its inputs
+    e2e_bits: int = 0
+    engine: bool = False  # carries an engine input: the combination check runs on its frames
     last_good_ns: int | None = None
     debounce: int = 0
     e2e_fault: bool = False
@@ -131,14 +145,21 @@ class Supervisor:
 
     ``cycle_times_ns`` gives each input message's cycle time, ``limits`` each SI input's
     (min, max) range from the DBC; the params' physical limits narrow them. Signals without
-    limits (``engine_running``) are not range-checked.
+    limits (``engine_running``) are not range-checked. ``sources`` (default: the contract's
+    three messages at ``cycle_times_ns``) says where each input comes from; ``constants``
+    holds the inputs an input map fixes (a mechanical pump, no fan signal, a fixed ambient:
+    the last one counts as a substitute).
     """
 
     cycle_times_ns: Mapping[str, int]
     limits: Mapping[str, tuple[float, float]]
     params: SupervisionParams
+    sources: Mapping[str, InputSource] | None = None
+    constants: Mapping[str, SiValue] = field(default_factory=dict)
     statistics: FaultStatistics = field(init=False, default_factory=FaultStatistics)
     _messages: dict[str, _Message] = field(init=False)
+    _inputs_of: dict[str, tuple[str, ...]] = field(init=False)
+    _source_of: dict[str, _Message] = field(init=False)
     _signals: dict[str, _Signal] = field(init=False)
     _start_ns: int | None = field(init=False, default=None)
     _initialised: bool = field(init=False, default=False)
@@ -158,13 +179,33 @@ class Supervisor:
 
     def __post_init__(self) -> None:
         p = self.params
-        missing = sorted(set(INPUT_SIGNALS) - set(self.cycle_times_ns))
-        if missing:
-            raise ValueError(f"no cycle time for input messages {missing}")
-        self._messages = {
-            name: _Message(round(p.timeout_cycles * self.cycle_times_ns[name]))
-            for name in INPUT_SIGNALS
-        }
+        sources = self.sources
+        if sources is None:
+            sources = contract_sources(self.cycle_times_ns)
+        self._messages, self._inputs_of, self._source_of = {}, {}, {}
+        for name, source in sources.items():
+            unknown = sorted(set(source.inputs) - set(INPUT_GROUP))
+            if unknown:
+                raise ValueError(f"source {name}: unknown inputs {unknown}")
+            if source.timeout_ns is not None:
+                timeout_ns = source.timeout_ns
+            elif source.cycle_time_ns is not None:
+                timeout_ns = round(p.timeout_cycles * source.cycle_time_ns)
+            else:
+                raise ValueError(f"source {name}: neither a cycle time nor a timeout")
+            groups = {INPUT_GROUP[i] for i in source.inputs}
+            m = _Message(
+                timeout_ns,
+                timeout_bits=sum(TIMEOUT_FAULT[g].value for g in groups),
+                e2e_bits=sum(E2E_FAULT[g].value for g in groups),
+                engine=bool(_ENGINE_INPUTS & set(source.inputs)),
+            )
+            self._messages[name] = m
+            self._inputs_of[name] = tuple(source.inputs)
+            for i in source.inputs:
+                if i in self._source_of:
+                    raise ValueError(f"input {i} has two sources")
+                self._source_of[i] = m
         self._signals = {}
         for names in INPUT_SIGNALS.values():
             for name in names:
@@ -209,7 +250,7 @@ class Supervisor:
         m.last_good_ns = t_ns
         m.timed_out = False
         rejected: list[str] = []
-        for name in INPUT_SIGNALS[message]:
+        for name in self._inputs_of[message]:
             if name not in values:
                 continue
             s = self._signals[name]
@@ -227,7 +268,7 @@ class Supervisor:
                 continue
             s.value = value
             s.good_ns = t_ns
-        if message == "EngineData":
+        if m.engine:
             sig = self._signals
             self._combination.update(
                 t_ns,
@@ -277,9 +318,9 @@ class Supervisor:
                     timed_out.append(name)
                 m.timed_out = True
             if m.timed_out:
-                faults |= _TIMEOUT_BIT[name]
+                faults |= m.timeout_bits
             if m.e2e_fault:
-                faults |= _E2E_BIT[name]
+                faults |= m.e2e_bits
         for name, bit in _RANGE_BIT.items():
             if self._signals[name].faulty(t_ns):
                 faults |= bit
@@ -407,6 +448,9 @@ class Supervisor:
 
     def _usable(self, name: str, t_ns: int, faults: int, blocking: int) -> bool:
         s = self._signals[name]
+        m = self._source_of.get(name)
+        if m is None or m.timed_out or m.e2e_fault:
+            return False
         return s.good_ns is not None and not s.faulty(t_ns) and not faults & blocking
 
     def _measurement_K(self, t_ns: int, faults: int) -> float | None:
@@ -420,12 +464,16 @@ class Supervisor:
         sig = self._signals
         substituted: list[str] = []
         inputs: dict[str, SiValue] = {}
+        constants = self.constants
         if self._usable("engine_speed_rad_s", t_ns, faults, _ENGINE) and self._usable(
             "bmep_Pa", t_ns, faults, _ENGINE
         ):
             inputs["engine_speed_rad_s"] = sig["engine_speed_rad_s"].value
             inputs["bmep_Pa"] = sig["bmep_Pa"].value
             running = sig["engine_running"].value
+            source = self._source_of.get("engine_running")
+            if source is None or source.timed_out or source.e2e_fault:
+                running = None  # taken as running: errs hot
             inputs["engine_running"] = bool(running) if running is not None else True
             if self._combination.suspect:
                 # Contradicting engine signals, not yet debounced: assume it runs (errs hot)
@@ -444,11 +492,16 @@ class Supervisor:
             substituted.append("vehicle_speed_m_s")
         if self._usable("temp_ambient_K", t_ns, faults, _AMBIENT):
             inputs["temp_ambient_K"] = sig["temp_ambient_K"].value
+        elif "temp_ambient_K" in constants:  # a fixed ambient is a guess: DEGRADED
+            inputs["temp_ambient_K"] = constants["temp_ambient_K"]
+            substituted.append("temp_ambient_K")
         else:
             inputs["temp_ambient_K"] = self._held_ambient_K(t_ns)
             substituted.append("temp_ambient_K")
         for name, substitute in (("coolant_pump_duty", None), ("fan_duty", 0.0)):
-            if self._usable(name, t_ns, faults, _COOLANT_DATA):
+            if name in constants:
+                inputs[name] = constants[name]
+            elif self._usable(name, t_ns, faults, _COOLANT_DATA):
                 inputs[name] = sig[name].value
             else:
                 inputs[name] = substitute
