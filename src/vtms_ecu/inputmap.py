@@ -24,6 +24,7 @@ import cantools
 from cantools.database import Database, Message, Signal
 
 from vtms_ecu.canio.mapped import MessageSpec, SignalSpec, j1939_missing_from
+from vtms_ecu.canio.obd import ObdSpec
 from vtms_ecu.canio.protection import (
     CHECKSUMS,
     CounterSpec,
@@ -123,7 +124,7 @@ class InputMap:
     db: Database = field(repr=False)
     messages: tuple[MessageSpec, ...]
     inputs: Mapping[str, InputSpec]
-    obd: object | None = None  # an ObdSpec (vtms_ecu.canio.obd) when inputs are polled
+    obd: ObdSpec | None = None  # when inputs are polled (OBD-II)
 
     def input(self, name: str) -> InputSpec:
         return self.inputs[name]
@@ -231,11 +232,16 @@ def _parse(
         raise ConfigError(f"inputs.{unknown[0]}: unknown input (inputs: {', '.join(INPUTS)})")
     fields: dict[str, list[SignalSpec]] = {}
     inputs: dict[str, InputSpec] = {}
+    pids: list[int] = []
     for name in INPUTS:
         if not inputs_table.has(name):
             raise ConfigError(f"inputs.{name}: missing (every input needs a source or a value)")
-        inputs[name] = _input(name, inputs_table.table(name), db, fields, obd, max_torque)
+        inputs[name] = _input(name, inputs_table.table(name), db, fields, obd, max_torque, pids)
     inputs_table.finish()
+    if obd is not None:
+        if not pids:
+            raise ConfigError("obd: no input names a pid")
+        obd = replace(obd, pids=tuple(pids))
     running = inputs["engine_running"]
     if running.via == "engine_speed":  # it comes with the engine speed
         speed = inputs["engine_speed"]
@@ -324,6 +330,7 @@ def _input(
     fields: dict[str, list[SignalSpec]],
     obd: object | None,
     max_torque: float | None,
+    pids: list[int],
 ) -> InputSpec:
     quantity = INPUTS[name]
     constant = _constant(name, t)
@@ -343,9 +350,12 @@ def _input(
     if t.has("pid"):
         if obd is None:
             raise ConfigError(f"{t.path('pid')}: a PID needs an [obd] table")
-        from vtms_ecu.canio.obd import obd_input
+        from vtms_ecu.canio.obd import obd_input, source_name
 
-        source = obd_input(obd, t, decoded)
+        pid = obd_input(t, decoded)
+        if pid not in pids:
+            pids.append(pid)
+        source = source_name(pid)
         t.finish()
         return InputSpec(name, quantity, via, source=source, decoded=decoded)
     source = _field(t, db, decoded, physical, fields)

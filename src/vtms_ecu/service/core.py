@@ -139,6 +139,7 @@ class ServiceCore:
             )
         )
         self._decoder = self._receiver.decoder
+        self._poller = self._receiver.inputs.poller
         self._latest = MappingProxyType(self._receiver.latest)
         self._state: State | None = None
         self._restored: State | None = None
@@ -164,15 +165,28 @@ class ServiceCore:
     @property
     def receive_ids(self) -> frozenset[int] | None:
         """The CAN IDs of the input messages; None when too many to list (J1939 wildcards)."""
-        return self._decoder.receive_ids()
+        return self._receiver.inputs.receive_ids()
 
     def can_filters(self) -> list[dict[str, int | bool]]:
         """Kernel receive filters for the input IDs only (python-can ``can_filters``)."""
-        return self._decoder.can_filters()
+        return self._receiver.inputs.can_filters()
 
     def on_frame(self, msg: can.Message, t_ns: int) -> bool:
         """Account for one received frame at ``t_ns``; True if its values were used."""
         return self._receiver.on_frame(msg, t_ns)
+
+    @property
+    def polling(self) -> bool:
+        """True when inputs are polled (OBD-II): the shell calls :meth:`poll`."""
+        return self._poller is not None
+
+    def poll(self, t_ns: int) -> list[can.Message]:
+        """The polling frames to send at ``t_ns`` (requests, ISO-TP flow control)."""
+        return self._poller.due(t_ns) if self._poller is not None else []
+
+    def next_poll_ns(self) -> int | None:
+        """When :meth:`poll` has something to send next; None: nothing scheduled."""
+        return self._poller.next_due_ns() if self._poller is not None else None
 
     @property
     def latest_inputs(self) -> Mapping[str, object]:
@@ -373,6 +387,10 @@ class ServiceCore:
         result = dict(self._count)
         for (message, status), n in self._decoder.counters.items():
             result[f"rx.{message}.{status.value}"] = n
+        if self._poller is not None:
+            result.update(self._poller.counters)
+            for pid, n in self._poller.pid_counts.items():
+                result[f"obd.pid.{pid:02X}"] = n
         return result
 
     def status(self) -> CoreStatus:
@@ -405,8 +423,12 @@ def input_sources(input_map: InputMap) -> dict[str, InputSource]:
     messages = {m.name: m for m in input_map.messages}
     sources = {}
     for name, inputs in input_map.sources().items():
-        m = messages[name]
-        sources[name] = InputSource(inputs, m.cycle_time_ns, m.timeout_ns)
+        m = messages.get(name)
+        if m is not None:
+            sources[name] = InputSource(inputs, m.cycle_time_ns, m.timeout_ns)
+        else:  # a polled PID: its age is its timeout
+            assert input_map.obd is not None
+            sources[name] = InputSource(inputs, timeout_ns=input_map.obd.age_limit_ns)
     return sources
 
 

@@ -277,6 +277,7 @@ class Daemon:
         """Loop until ``stop`` is set (or the clock passes ``until_ns``); returns 0."""
         core, link, clock, notifier = self.core, self.link, self.clock, self.notifier
         period = core.period_ns
+        polling = core.polling  # OBD-II: requests and flow control go out between ticks
         next_ns = clock.now_ns()
         missed = False
         ready = False
@@ -324,9 +325,15 @@ class Daemon:
             if not link.ensure(now):
                 clock.idle_until(next_ns, stop)
                 continue
-            msg = link.recv(clock.recv_timeout_s(next_ns))
+            wake_ns = next_ns
+            if polling:
+                for frame in core.poll(now):
+                    link.send(frame)
+                due = core.next_poll_ns()
+                wake_ns = min(next_ns, due) if due is not None else next_ns
+            msg = link.recv(clock.recv_timeout_s(wake_ns))
             if msg is None:
-                clock.idle_until(next_ns, stop)
+                clock.idle_until(wake_ns, stop)
             else:
                 core.on_frame(msg, clock.now_ns())
         notifier.stopping()

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import can
 
 from vtms_ecu.canio.mapped import MappedDecoder
+from vtms_ecu.canio.obd import ObdPoller, source_name
 from vtms_ecu.inputmap import InputMap
 from vtms_ecu.supervision.inputs import INPUT_GROUP
 from vtms_ecu.supervision.supervisor import Supervisor
@@ -62,16 +63,31 @@ class MappedInputs:
         self.decoder = MappedDecoder(input_map.db, input_map.messages)
         self._derive = Derivation(input_map, vehicle)
         self._derive_needed = self._derive.needed
+        self.poller: ObdPoller | None = None
+        if input_map.obd is not None:
+            from vtms_ecu.canio.obd import ObdPoller
+
+            self.poller = ObdPoller(input_map.obd)
 
     def receive_ids(self) -> frozenset[int] | None:
-        return self.decoder.receive_ids()
+        ids = self.decoder.receive_ids()
+        if ids is not None and self.poller is not None:
+            ids = ids | self.poller.response_ids
+        return ids
 
     def can_filters(self) -> list[dict[str, int | bool]]:
-        return self.decoder.can_filters()
+        extra = self.poller.spec.can_filters() if self.poller is not None else []
+        return [*self.decoder.can_filters(), *extra]
 
     def on_data(
         self, arbitration_id: int, data: bytes | bytearray, t_ns: int, is_extended: bool = False
     ) -> list[SourceValues] | None:
+        poller = self.poller
+        if poller is not None and poller.is_response(arbitration_id, is_extended):
+            return [
+                SourceValues(source_name(r.pid), t_ns, True, self._derive({r.quantity: r.value}))
+                for r in poller.on_frame(arbitration_id, bytes(data), t_ns, is_extended)
+            ]
         decoded = self.decoder.decode(arbitration_id, data, t_ns, is_extended)
         if decoded is None:
             return None
