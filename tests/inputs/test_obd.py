@@ -103,3 +103,51 @@ def test_dropped_slow_and_single_pid_answers():
     # After two partial answers the poller asks one PID at a time: every PID comes.
     for pid in ("0C", "0D", "04", "05"):
         assert c[f"obd.pid.{pid}"] >= 3, c
+
+
+def test_a_recorded_obd_session_replays_to_the_live_results(tmp_path):
+    """A candump-format log of the live poll (requests, ISO-TP answers, the daemon's outputs)
+    replays through the same map to the outputs the daemon published."""
+    from vtms_ecu.replay import replay
+
+    channel = f"vtms-obd-{next(_channels)}"
+    log = tmp_path / "session.log"
+    recorder_bus = can.Bus(interface="virtual", channel=channel)
+    recorder = can.Notifier(recorder_bus, [can.Logger(str(log))])
+    db = load_database()
+    core = ServiceCore(db, load_vehicle(), inputs=load_input_map("obd2", db))
+    clock = MonotonicClock()
+    spec = BusSpec("virtual", channel, can_filters=tuple(core.can_filters()))
+    link = BusLink(lambda: open_bus(spec), clock, name=spec.describe())
+    link.open()
+    ecu_bus = can.Bus(interface="virtual", channel=channel)
+    ecu = ObdEcu(ecu_bus, values={0x0C: 1800 * 4, 0x0D: 40, 0x04: 120, 0x05: 60 + 40})
+    try:
+        Daemon(core, link, clock).run(threading.Event(), until_ns=clock.now_ns() + 6 * S)
+    finally:
+        ecu.stop()
+        ecu_bus.shutdown()
+        recorder.stop()
+        for listener in recorder.listeners:
+            listener.stop()
+        recorder_bus.shutdown()
+    result = replay([log], ServiceCore(db, load_vehicle(), inputs=load_input_map("obd2", db)))
+    temps = db.get_message_by_name("VirtualTemps")
+    live = [
+        temps.decode(bytes(m.data))
+        for m in can.LogReader(str(log))
+        if m.arbitration_id == temps.frame_id
+    ]
+    table = result.table
+    assert len(table) == pytest.approx(len(live), abs=1)
+    n = min(len(live), len(table))
+    assert n >= 50
+    # The replay's ticks fall on the live run's (the first output frame's time); the frames'
+    # times in the log are the logger's, a few microseconds after the daemon's own reading of
+    # the clock: a frame that close to a tick could land on the other side of it. So the
+    # published temperatures agree to the 0.1 K resolution of the DBC on most ticks, and
+    # everywhere within two steps.
+    diffs = [abs(live[k]["ValveBridgeTemp"] - table["ValveBridgeTemp"].iloc[k]) for k in range(n)]
+    assert max(diffs) <= 0.2 + 1e-9, max(diffs)
+    assert sum(d < 1e-9 for d in diffs) >= 0.9 * n
+    assert result.counters["obd.pid.0C"] == core.counters()["obd.pid.0C"]

@@ -224,7 +224,8 @@ class _IsoTpLink:
         )
         address = isotp.Address(mode, txid=spec.physical_id(response_id), rxid=response_id)
         self._queue: deque[object] = deque()
-        self.outgoing: list[can.Message] = []
+        # Bounded: nobody sends flow control when a log is replayed.
+        self.outgoing: deque[can.Message] = deque(maxlen=16)
         self._errors = errors
         logging.getLogger("vtms_ecu.isotp").setLevel(logging.CRITICAL)  # counted instead
         self._stack = isotp.TransportLayerLogic(
