@@ -6,13 +6,13 @@ import math
 
 import can
 import pytest
-from j1939_sim import J1939Engine
 
 from vtms_ecu.canio.dbc import load_database
 from vtms_ecu.canio.faults import FaultFlag
 from vtms_ecu.canio.mapped import j1939_missing_from, j1939_pgn
 from vtms_ecu.inputmap import load_input_map
 from vtms_ecu.service.core import ServiceCore
+from vtms_ecu.service.j1939_sim import J1939Engine
 from vtms_ecu.vehicle import load_vehicle
 
 S = 1_000_000_000

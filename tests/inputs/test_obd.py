@@ -9,7 +9,6 @@ import threading
 
 import can
 import pytest
-from obd_ecu import ObdEcu
 
 from vtms_ecu.canio.dbc import load_database
 from vtms_ecu.canio.obd import ObdPoller, ObdSpec, parse_response, supported_from_bitmap
@@ -17,6 +16,7 @@ from vtms_ecu.inputmap import load_input_map
 from vtms_ecu.service.clock import MonotonicClock
 from vtms_ecu.service.core import ServiceCore
 from vtms_ecu.service.daemon import BusLink, BusSpec, Daemon, open_bus
+from vtms_ecu.service.obd_sim import ObdEcu
 from vtms_ecu.vehicle import load_vehicle
 
 _channels = itertools.count()

@@ -1,4 +1,5 @@
-"""A J1939 engine on the bus: EEC1, ET1, CCVS1, AMB, FD1 at their cycle times (packaged DBC).
+"""A J1939 engine on the bus (tests, benchmarks, HIL): EEC1, ET1, CCVS1, AMB, FD1 at their
+cycle times (the packaged DBC).
 
 Fields are encoded by cantools from physical values; ``speed_raw``/``coolant_raw`` put a raw
 value of the "error" or "not available" range on the wire instead, as a real engine does when
@@ -12,7 +13,7 @@ from pathlib import Path
 import can
 import cantools
 
-DBC = Path(__file__).resolve().parents[2] / "dbc" / "j1939_engine.dbc"
+DBC = Path(__file__).resolve().parents[1] / "dbc" / "j1939_engine.dbc"
 MS = 1_000_000
 
 

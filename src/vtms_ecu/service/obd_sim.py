@@ -7,12 +7,14 @@ held), or from constants. Faults on demand: PIDs it does not support (left out o
 0x00/0x20/0x40 bitmaps, never answered), a delay before each answer (``slow_ms``), every
 ``drop_every``-th request unanswered, only one PID per answer (``single_pid``).
 
-Run as a process on a bus: ``python obd_ecu.py --channel vcan0 --recording live1.csv``.
+Run as a process on a bus: ``python -m vtms_ecu.service.obd_sim --channel vcan0 --recording
+live1.csv`` (tests, benchmarks, HIL; it needs can-isotp, the ``obd`` extra).
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import threading
 import time
 from pathlib import Path
@@ -21,6 +23,7 @@ import can
 import isotp
 import numpy as np
 
+_log = logging.getLogger(__name__)
 REQUEST_IDS = (0x7DF, 0x7E0)
 RESPONSE_ID = 0x7E8
 # The PIDs of a carOBD log (Toyota Etios): no ambient (0x46), no MAF (0x10), no oil (0x5C).
@@ -170,7 +173,8 @@ def main() -> None:
     recording = read_carobd(args.recording) if args.recording else None
     ecu = ObdEcu(bus, recording, slow_ms=args.slow_ms, drop_every=args.drop_every,
                  start_s=args.start_s)  # fmt: skip
-    print("obd_ecu_started", flush=True)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    _log.info("obd_ecu_started")
     try:
         time.sleep(args.duration)
     except KeyboardInterrupt:
@@ -178,7 +182,7 @@ def main() -> None:
     finally:
         ecu.stop()
         bus.shutdown()
-        print(f"obd_ecu_stopped requests={ecu.requests} answered={ecu.answered}", flush=True)
+        _log.info("obd_ecu_stopped requests=%d answered=%d", ecu.requests, ecu.answered)
 
 
 if __name__ == "__main__":
