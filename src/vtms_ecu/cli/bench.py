@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import sys
 
 # Suite name -> "module:function"; the function takes quick: bool and returns a Report.
 BENCHMARKS: dict[str, str] = {
@@ -29,12 +30,22 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "--quick", action="store_true", help="shorter runs (a smoke test, not the figures)"
     )
     p.add_argument("--duration", type=float, help="run length [s] of timed suites (service: 600)")
+    p.add_argument(
+        "--source",
+        choices=("contract", "j1939", "obd2"),
+        help="service: the input traffic and map (default: contract)",
+    )
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     module, func = BENCHMARKS[args.suite].split(":")
-    extra = {"duration_s": args.duration} if args.duration is not None else {}
+    extra: dict[str, object] = {"duration_s": args.duration} if args.duration is not None else {}
+    if args.source is not None:
+        if args.suite != "service":
+            print("error: --source is for the service suite", file=sys.stderr)
+            return 2
+        extra["source"] = args.source
     report = getattr(importlib.import_module(module), func)(args.quick, **extra)
     if args.json:
         print(json.dumps(report.as_dict()))

@@ -14,6 +14,11 @@ IDs. Figures, each against its target:
 - the process's peak RSS (<= 100 MB);
 - start-up to the first published frame of `vtms-ecu run` as a fresh process (< 2 s).
 
+``--source`` picks the input traffic: ``contract`` (the above), ``j1939`` (the packaged J1939
+map, :mod:`.j1939_sim` at its cycle times: EEC1 50/s, CCVS1 10/s, ET1, AMB, FD1 1/s) or
+``obd2`` (the packaged OBD-II map polling :mod:`.obd_sim` over can-isotp at 5 Hz; the report
+adds each PID's achieved sample rate).
+
 The virtual bus filters by ID in Python where SocketCAN does it in the kernel, so the extra
 frames cost more here than on a real bus. The machine is shared: the report carries the load
 average; jitter depends on it, CPU time hardly.
@@ -37,7 +42,7 @@ from .clock import MonotonicClock
 from .lean import import_can_lean
 
 if TYPE_CHECKING:
-    from .vehicle_sim import VehicleSim
+    pass
 
 __all__ = ["run"]
 
@@ -65,7 +70,10 @@ def _percentile(values: list[float], q: float) -> float:
     return ordered[k]
 
 
-def _traffic(sim: VehicleSim, channel: str, stop: threading.Event, flood: threading.Event) -> None:
+SOURCES = ("contract", "j1939", "obd2")
+
+
+def _traffic(sim: object, channel: str, stop: threading.Event, flood: threading.Event) -> None:
     """The other ECUs of the bus, on absolute 10 ms deadlines: the vehicle's frames when
     due, 20 unrelated frames per slot once ``flood`` is set, and the frames others sent to
     this bus are read and dropped (a virtual bus queues everything for every member)."""
@@ -86,8 +94,14 @@ def _traffic(sim: VehicleSim, channel: str, stop: threading.Event, flood: thread
     k = 0
     with can.Bus(interface="virtual", channel=channel) as bus:
         while not stop.is_set():
-            for frame in sim.frames_due(next_ns - t0_ns):
-                bus.send(frame)
+            if sim is not None:
+                frames = (
+                    sim.frames_due(next_ns - t0_ns)  # type: ignore[attr-defined]
+                    if hasattr(sim, "frames_due")
+                    else sim.step(period_ns)  # type: ignore[attr-defined]
+                )
+                for frame in frames:
+                    bus.send(frame)
             if flood.is_set():
                 for _ in range(per_burst):
                     bus.send(extra[k % len(extra)])
@@ -128,7 +142,7 @@ def startup_to_first_frame_s() -> float:
     return elapsed
 
 
-def run(quick: bool, duration_s: float | None = None) -> Report:
+def run(quick: bool, duration_s: float | None = None, source: str = "contract") -> Report:
     # The daemon's own start-up: python-can without its MF4 extras (see service/lean.py).
     import_can_lean()
     from vtms_ecu.canio.dbc import load_database
@@ -139,10 +153,19 @@ def run(quick: bool, duration_s: float | None = None) -> Report:
     from .vehicle_sim import VehicleSim
 
     duration = duration_s or (QUICK_DURATION_S if quick else DEFAULT_DURATION_S)
+    if source not in SOURCES:
+        raise ValueError(f"source {source!r} is not one of {', '.join(SOURCES)}")
+    from vtms_ecu.inputmap import load_input_map
+
     db = load_database()
     vehicle = load_vehicle()
     channel = f"vtms-bench-{os.getpid()}"
-    core = ServiceCore(db, vehicle)
+    inputs = load_input_map(
+        None if source == "contract" else source,
+        db,
+        vehicle_max_torque_Nm=vehicle.engine.max_torque_Nm,
+    )
+    core = ServiceCore(db, vehicle, inputs=inputs)
     clock = MonotonicClock()
     spec = BusSpec("virtual", channel, can_filters=tuple(core.can_filters()))
     link = BusLink(lambda: open_bus(spec), clock, name=spec.describe())
@@ -167,7 +190,21 @@ def run(quick: bool, duration_s: float | None = None) -> Report:
 
     daemon = Daemon(core, link, clock, on_tick=on_tick)
     stop = threading.Event()
-    sim = VehicleSim(db, vehicle, "nedc", loop=True)
+    ecu = ecu_bus = None
+    sim: object = None
+    if source == "contract":
+        sim = VehicleSim(db, vehicle, "nedc", loop=True)
+    elif source == "j1939":
+        from .j1939_sim import J1939Engine
+
+        sim = J1939Engine(rpm=1500.0, torque_pct=45.0, coolant_degC=85.0)
+    else:
+        import can
+
+        from .obd_sim import ObdEcu
+
+        ecu_bus = can.Bus(interface="virtual", channel=channel)
+        ecu = ObdEcu(ecu_bus)
     traffic = threading.Thread(target=_traffic, args=(sim, channel, stop, flood_go), daemon=True)
     traffic.start()
     scheduling = ["other"]
@@ -184,6 +221,9 @@ def run(quick: bool, duration_s: float | None = None) -> Report:
     daemon_thread.join()
     stop.set()
     traffic.join(timeout=5)
+    if ecu is not None:
+        ecu.stop()
+        ecu_bus.shutdown()  # type: ignore[union-attr]
 
     counters = daemon.all_counters()
     (c0, w0), (c1, w1), (c2, w2) = cpu_marks["begin"], cpu_marks["half"], cpu_marks["end"]
@@ -193,6 +233,7 @@ def run(quick: bool, duration_s: float | None = None) -> Report:
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
     report = Report("service")
+    report.figures["source"] = source
     report.figures["duration_s"] = duration
     report.figures["load_average_1min"] = os.getloadavg()[0]
     report.figures["cpus"] = os.cpu_count()
@@ -204,6 +245,12 @@ def run(quick: bool, duration_s: float | None = None) -> Report:
     report.figures["jitter_median_ms"] = _percentile(jitter_ms, 0.5)
     report.figures["jitter_max_ms"] = max(jitter_ms, default=float("nan"))
     report.figures["loop_lag_max_ms"] = counters["loop.lag_max_ns"] / 1e6
+    if source == "obd2":
+        run_s = (w2 - w0) / _NS  # from the first tick to the last
+        for key in sorted(k for k in counters if k.startswith("obd.pid.")):
+            report.figures[f"{key}_per_s"] = counters[key] / run_s
+        for key in ("obd.requests", "obd.missing", "obd.late", "obd.isotp_errors"):
+            report.figures[key] = counters[key]
     report.check("cpu_nominal_fraction", cpu_nominal, "of one core", "<=", TARGET_CPU_NOMINAL)
     report.check("cpu_extra_2000fps_fraction", cpu_extra, "of one core", "<=", TARGET_CPU_EXTRA)
     report.check(
