@@ -31,7 +31,8 @@ CAROBD_PIDS = (0x04, 0x05, 0x0C, 0x0D)
 
 
 def read_carobd(path: Path) -> dict[str, np.ndarray]:
-    """time_s, rpm, speed_kmh, load_pct, coolant_degC of a carOBD CSV (last row per stamp)."""
+    """time_s (from the first row), rpm, speed_kmh, load_pct, coolant_degC of a carOBD CSV
+    (the last row of each time stamp, gaps held)."""
     import pandas as pd
 
     df = pd.read_csv(path, skipinitialspace=True, index_col=False)
@@ -45,6 +46,7 @@ def read_carobd(path: Path) -> dict[str, np.ndarray]:
     }
     out = pd.DataFrame({k: pd.to_numeric(df[c], errors="coerce") for k, c in pick.items()})
     out = out.ffill().dropna().drop_duplicates("time_s", keep="last")
+    out["time_s"] -= out["time_s"].iloc[0]  # from the first row, as `vtms-ecu import` does
     return {k: out[k].to_numpy(float) for k in pick}
 
 
@@ -174,7 +176,8 @@ def main() -> None:
     ecu = ObdEcu(bus, recording, slow_ms=args.slow_ms, drop_every=args.drop_every,
                  start_s=args.start_s)  # fmt: skip
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    _log.info("obd_ecu_started")
+    # The wall-clock time of recording time start_s, for comparisons with the recording.
+    _log.info("obd_ecu_started t0_unix=%.6f", time.time() - (ecu.now_s() - args.start_s))
     try:
         time.sleep(args.duration)
     except KeyboardInterrupt:

@@ -1,0 +1,288 @@
+"""Inputs from a vehicle's own bus on real SocketCAN (vcan0), can-utils as the independent
+client: the daemon polling a simulated OBD-II ECU over ISO-TP (can-isotp in user space),
+compared with `vtms-ecu import` of the same recording and with a replay of candump's log; a
+J1939 engine with "not available" values; a user DBC with an authenticated (SecOC) message,
+a replayed frame and a wrong MAC sent with cansend. Runs inside ../shared/vcan/run-in-vcan.sh.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from test_service_vcan import Proc
+
+from vtms_ecu.canio.dbc import load_database
+
+pytestmark = [
+    pytest.mark.vcan,
+    pytest.mark.skipif(os.environ.get("VCAN_GUEST") != "1", reason="needs run-in-vcan.sh"),
+    pytest.mark.skipif(shutil.which("candump") is None, reason="can-utils not installed"),
+]
+
+REPO = Path(__file__).resolve().parents[2]
+CHANNEL = "vcan0"
+RECORDING = "carobd/live1.csv"
+#: Seconds of the drive polled live (the guest's one CPU runs ECU, daemon and candump).
+LIVE_S = 60.0
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    paths = [str(REPO / "src"), str(REPO / "tests" / "inputs"), env.get("PYTHONPATH", "")]
+    env["PYTHONPATH"] = os.pathsep.join(paths)
+    env.pop("NOTIFY_SOCKET", None)
+    return env
+
+
+class Candump:
+    """``candump -l`` (a log file) in the background."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self.popen = subprocess.Popen(
+            ["candump", "-l", CHANNEL], cwd=folder,
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+
+    def stop(self) -> Path:
+        self.popen.terminate()
+        self.popen.wait(timeout=10)
+        (log,) = self.folder.glob("candump-*.log")
+        return log
+
+
+def _python(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, *args], env=_env(), stderr=subprocess.PIPE, text=True)
+
+
+def _end(proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
+    """Wait for a helper process (terminate it if it is still running) and close its pipe."""
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.terminate()
+        proc.wait(timeout=10)
+    if proc.stderr is not None:
+        proc.stderr.close()
+
+
+def _wait_line(proc: subprocess.Popen, marker: str) -> str:
+    for line in proc.stderr:  # type: ignore[union-attr]
+        if marker in line:
+            return line
+    raise AssertionError(f"no {marker!r}")
+
+
+def _outputs(log: Path) -> pd.DataFrame:
+    """The daemon's published VirtualTemps/VirtualTempStatus in candump's log, by time."""
+    db = load_database()
+    temps = db.get_message_by_name("VirtualTemps")
+    status = db.get_message_by_name("VirtualTempStatus")
+    rows = []
+    last: dict[str, float] = {}
+    for line in log.read_text().splitlines():
+        stamp, _iface, frame = line.split()
+        can_id, data = frame.split("#")
+        if int(can_id, 16) == temps.frame_id:
+            last = dict(temps.decode(bytes.fromhex(data)), t=float(stamp.strip("()")))
+        elif int(can_id, 16) == status.frame_id and last:
+            rows.append({**last, **status.decode(bytes.fromhex(data), decode_choices=False)})
+    return pd.DataFrame(rows)
+
+
+@pytest.fixture(scope="module")
+def obd_session(tmp_path_factory, shared_data):
+    """The daemon polls the simulated ECU (slow and dropped answers, no ambient PID)."""
+    from vtms_ecu.recordings import read_recording
+    from vtms_ecu.vehicle import load_vehicle
+
+    folder = tmp_path_factory.mktemp("obd")
+    recording = shared_data / RECORDING
+    vehicle_path = REPO / "src/vtms_ecu/vehicles/toyota_etios_1.5.toml"
+    table = read_recording(recording, "carobd", load_vehicle(vehicle_path))
+    ambient = float(table["ambient_temp_degC"].iloc[0])  # the import's estimate
+    text = (REPO / "src/vtms_ecu/maps/obd2.toml").read_text()
+    text = text.replace(
+        "[inputs.ambient]\npid = 0x46", f"[inputs.ambient]\nconstant_degC = {ambient}"
+    )
+    obd_map = folder / "obd.toml"
+    obd_map.write_text(text)
+    dump = Candump(folder)
+    time.sleep(0.5)
+    ecu = _python("-m", "vtms_ecu.service.obd_sim", "--channel", CHANNEL, "--recording",
+                  str(recording), "--slow-ms", "30", "--drop-every", "10",
+                  "--duration", str(LIVE_S + 30))  # fmt: skip
+    daemon = None
+    try:
+        t0_unix = float(_wait_line(ecu, "obd_ecu_started").split("t0_unix=")[1])
+        daemon = Proc("run", "--interface", "socketcan", "--channel", CHANNEL,
+                      "--inputs", str(obd_map), "--vehicle", str(vehicle_path),
+                      "--duration", str(LIVE_S))  # fmt: skip
+        code = daemon.popen.wait(timeout=LIVE_S + 60)
+        daemon.wait_for(" stopped ")
+    finally:
+        if daemon is not None:
+            daemon.kill()
+        ecu.terminate()
+        _end(ecu)
+        log = dump.stop()
+    return {"log": log, "map": obd_map, "vehicle": vehicle_path, "recording": recording,
+            "t0_unix": t0_unix, "code": code, "daemon_log": "".join(daemon.log)}  # fmt: skip
+
+
+def test_the_daemon_polls_over_isotp_and_counts_the_bad_answers(obd_session):
+    assert obd_session["code"] == 0, obd_session["daemon_log"]
+    stopped = next(x for x in obd_session["daemon_log"].splitlines() if " stopped " in x)
+    counts = dict(kv.split("=") for kv in stopped.split() if "=" in kv)
+    assert int(counts["obd.missing"]) >= 5  # every tenth request dropped
+    # Supported: 0x04 0x05 0x0C 0x0D, one request of four at 5 Hz, less the dropped ones.
+    for pid in ("04", "05", "0C", "0D"):
+        rate = int(counts[f"obd.pid.{pid}"]) / LIVE_S
+        assert rate >= 3.0, (pid, rate)
+    assert "obd.pid.46" not in counts  # the car has no ambient PID: never asked
+
+
+def test_the_live_poll_matches_the_import_of_the_same_recording(obd_session, tmp_path):
+    """`vtms-ecu import` of the recording, replayed, against what the daemon published."""
+    imported = tmp_path / "imported.log"
+    env = _env()
+    run = [sys.executable, "-m", "vtms_ecu.cli.main"]
+    subprocess.run([*run, "import", str(obd_session["recording"]), "--preset", "carobd",
+                    "--vehicle", str(obd_session["vehicle"]), "--out", str(imported)],
+                   check=True, env=env, capture_output=True, timeout=300)  # fmt: skip
+    out = tmp_path / "imported.csv"
+    subprocess.run([*run, "replay", str(imported), "--vehicle", str(obd_session["vehicle"]),
+                    "--out", str(out)], check=True, env=env, capture_output=True,
+                   timeout=300)  # fmt: skip
+    reference = pd.read_csv(out)
+    live = _outputs(obd_session["log"])
+    live = live[live["ServiceMode"] != 0]  # INIT: no model yet
+    t_rec = live["t"].to_numpy() - obd_session["t0_unix"]  # recording time of each frame
+    for name, tolerance_K in (("CoolantTempEngineOutModel", 1.5), ("ValveBridgeTemp", 8.0)):
+        ref = np.interp(t_rec, reference["time_s"], reference[name])
+        err = np.abs(live[name].to_numpy() - ref)
+        # The two runs see the same recording, differently: the daemon's model starts a few
+        # seconds into it (after its start-up) from the coolant reading then, and samples
+        # each PID as polled at 5 Hz and held (with dropped answers), where import
+        # interpolates between the ~1 s rows. The slow coolant path agrees within 1.5 K;
+        # the valve bridge follows load within seconds and differs more in transients.
+        assert np.median(err) <= tolerance_K / 3, (name, float(np.median(err)))
+        assert np.max(err) <= tolerance_K, (name, float(np.max(err)))
+
+
+def test_candumps_log_of_the_poll_replays_to_the_live_results(obd_session, tmp_path):
+    out = tmp_path / "replayed.csv"
+    subprocess.run([sys.executable, "-m", "vtms_ecu.cli.main", "replay", str(obd_session["log"]),
+                    "--inputs", str(obd_session["map"]), "--vehicle", str(obd_session["vehicle"]),
+                    "--out", str(out)], check=True, env=_env(), capture_output=True,
+                   timeout=300)  # fmt: skip
+    replayed = pd.read_csv(out)
+    live = _outputs(obd_session["log"])
+    n = min(len(live), len(replayed))
+    assert n >= LIVE_S * 10 * 0.8
+    # Ticks on the live run's grid; frame times are candump's, a little after the daemon's
+    # own: a frame that close to a tick may fall on its other side (see tests/inputs).
+    diff = np.abs(live["ValveBridgeTemp"].to_numpy()[:n] - replayed["ValveBridgeTemp"][:n])
+    assert np.mean(diff < 1e-6) >= 0.8
+    assert np.max(diff) <= 1.0
+
+
+J1939_SENDER = """
+import sys, time, can
+from vtms_ecu.service.j1939_sim import J1939Engine
+engine = J1939Engine(rpm=1400.0, torque_pct=40.0, coolant_degC=85.0)
+bus = can.Bus(interface="socketcan", channel="vcan0")
+t0 = time.monotonic()
+print("j1939_started", file=sys.stderr, flush=True)
+while time.monotonic() - t0 < float(sys.argv[1]):
+    if time.monotonic() - t0 > float(sys.argv[2]):
+        engine.coolant_raw = 0xFF  # the coolant sensor: not available
+    for frame in engine.step(10_000_000):
+        bus.send(frame)
+    time.sleep(0.01)
+"""
+
+
+def test_a_j1939_engine_with_not_available_values(tmp_path):
+    dump = Candump(tmp_path)
+    sender = _python("-c", J1939_SENDER, "25", "15")
+    daemon = None
+    try:
+        _wait_line(sender, "j1939_started")
+        daemon = Proc("run", "--interface", "socketcan", "--channel", CHANNEL,
+                      "--inputs", "j1939", "--duration", "20")  # fmt: skip
+        assert daemon.popen.wait(timeout=80) == 0
+        daemon.wait_for(" stopped ")
+    finally:
+        if daemon is not None:
+            daemon.kill()
+        _end(sender)
+        log = dump.stop()
+    out = _outputs(log)
+    assert len(out) > 100
+    flags = out["FaultFlags"].astype(int).to_numpy()
+    # Before the sensor fails: no coolant fault; after: CoolantSensorFault (bit 10) and the
+    # engine-out coolant published as the model's substitute (qualifier 2).
+    assert flags[len(flags) // 4] & (1 << 10) == 0
+    assert flags[-1] & (1 << 10)
+    assert out["CoolantTempEngineOutModelQual"].iloc[-1] == 2
+    stopped = next(x for x in daemon.log if " stopped " in x)
+    assert "rx.ET1.not_available=" in stopped
+
+
+SECOC_SENDER = """
+import sys, time, can
+from user_bus import UserCar
+car = UserCar()
+bus = can.Bus(interface="socketcan", channel="vcan0")
+t0 = time.monotonic()
+print("car_started", file=sys.stderr, flush=True)
+k = 0
+while time.monotonic() - t0 < float(sys.argv[1]):
+    for frame in car.frames(k * 10_000_000):
+        bus.send(frame)
+    k += 1
+    time.sleep(0.01)
+"""
+
+
+def test_secoc_input_rejects_a_replayed_frame_and_a_wrong_mac(tmp_path):
+    sys.path.insert(0, str(REPO / "tests" / "inputs"))
+    from user_bus import secoc_map
+
+    secoc = secoc_map(tmp_path)
+    dump = Candump(tmp_path)
+    sender = _python("-c", SECOC_SENDER, "20")
+    daemon = None
+    try:
+        _wait_line(sender, "car_started")
+        daemon = Proc("run", "--interface", "socketcan", "--channel", CHANNEL,
+                      "--inputs", str(secoc), "--duration", "12")  # fmt: skip
+        daemon.wait_for(" ready ")
+        time.sleep(3.0)
+        first = subprocess.run(["candump", "-L", "-n", "1", f"{CHANNEL},3A0:7FF"],
+                               capture_output=True, text=True, timeout=10,
+                               check=True).stdout.split()[2]  # fmt: skip
+        time.sleep(1.0)
+        subprocess.run(["cansend", CHANNEL, first], check=True)  # a recorded frame, again
+        can_id, data = first.split("#")
+        forged = data[:-2] + f"{int(data[-2:], 16) ^ 0xFF:02X}"
+        subprocess.run(["cansend", CHANNEL, f"{can_id}#{forged}"], check=True)  # wrong MAC
+        assert daemon.popen.wait(timeout=60) == 0
+        daemon.wait_for(" stopped ")
+    finally:
+        if daemon is not None:
+            daemon.kill()
+        _end(sender)
+        dump.stop()
+    stopped = next(x for x in daemon.log if " stopped " in x)
+    assert "rx.SECURE_COOLANT.replayed=1" in stopped, stopped
+    assert "rx.SECURE_COOLANT.not_authentic=1" in stopped, stopped
