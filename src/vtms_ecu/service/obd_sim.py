@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import queue
 import threading
 import time
 from pathlib import Path
@@ -82,8 +83,7 @@ class ObdEcu:
             params={"tx_padding": 0xAA, "stmin": 0, "blocksize": 0},
         )  # fmt: skip
         self.stack.start()
-        self._pending: list[tuple[float, bytes]] = []
-        self._lock = threading.Lock()
+        self._queue: queue.Queue[tuple[float, bytes]] = queue.Queue()
         self._sender = threading.Thread(target=self._send_loop, daemon=True)
         self._sender.start()
 
@@ -138,21 +138,24 @@ class ObdEcu:
             if self.single_pid and len(answer) > 1:
                 break
         if len(answer) > 1:
-            with self._lock:
-                self._pending.append((time.monotonic() + self.slow_s, bytes(answer)))
+            self._queue.put((time.monotonic() + self.slow_s, bytes(answer)))
 
     def _send_loop(self) -> None:
+        """Answers in due order; blocks on the queue (no polling loop: the vcan guest has one
+        CPU for this, the daemon and candump)."""
         while not self._stop.is_set():
-            now = time.monotonic()
-            with self._lock:
-                ready = [p for t, p in self._pending if t <= now]
-                self._pending = [(t, p) for t, p in self._pending if t > now]
-            for payload in ready:
-                while self.stack.transmitting():
-                    time.sleep(0.0005)
-                self.stack.send(payload)
-                self.answered += 1
-            time.sleep(0.001)
+            try:
+                due, payload = self._queue.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            delay = due - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            deadline = time.monotonic() + 1.0
+            while self.stack.transmitting() and time.monotonic() < deadline:
+                self._stop.wait(0.002)  # the previous answer's consecutive frames
+            self.stack.send(payload)
+            self.answered += 1
 
     def stop(self) -> None:
         self._stop.set()
