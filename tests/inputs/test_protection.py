@@ -154,3 +154,25 @@ def test_forged_and_replayed_coolant_frames_are_counted_flagged_and_never_used(t
     assert status.faults & FaultFlag.COOLANT_DATA_E2E
     assert status.mode.name == "DEGRADED"
     assert core.latest_inputs["temp_coolant_engine_out_K"] == temp_before
+
+
+def test_the_service_saves_the_freshness_and_a_restart_rejects_the_old_frames(tmp_path):
+    from vtms_ecu.service.inputs import save_freshness
+
+    fv_file = tmp_path / "freshness.txt"
+    path = secoc_map(tmp_path)
+    path.write_text(path.read_text() + f'freshness_file = "{fv_file}"\n')
+    db = load_database()
+    car = UserCar()
+    cool_id = car.db.get_message_by_name("SECURE_COOLANT").frame_id
+    core = ServiceCore(db, load_vehicle(), inputs=load_input_map(path, db))
+    frames = [car.secure_coolant() for _ in range(20)]
+    for k, data in enumerate(frames):
+        assert core.on_data(cool_id, data, k * 100 * MS)
+    save_freshness(core.mapped_inputs)
+    assert fv_file.read_text() == "20\n"
+    assert oct(fv_file.stat().st_mode & 0o777) == "0o600"
+    restarted = ServiceCore(db, load_vehicle(), inputs=load_input_map(path, db))
+    assert not restarted.on_data(cool_id, frames[-1], 0)  # recorded before the restart
+    assert restarted.counters()["rx.SECURE_COOLANT.replayed"] == 1
+    assert restarted.on_data(cool_id, car.secure_coolant(), 1)

@@ -109,6 +109,18 @@ def run(args: argparse.Namespace) -> int:
     from vtms_ecu.service.persist import attach
 
     attach(daemon, config)  # warm start and periodic saves when state_file is configured
+    if core.mapped_inputs.freshness():  # SecOC: the freshness must not go back after a restart
+        from vtms_ecu.service.inputs import save_freshness
+
+        saved = [0]
+
+        def freshness_hook(core: ServiceCore, t_ns: int) -> None:
+            if t_ns - saved[0] >= 10 * 1_000_000_000:
+                saved[0] = t_ns
+                save_freshness(core.mapped_inputs)
+
+        daemon.add_tick_hook(freshness_hook)
+        daemon.add_stop_hook(lambda core, t_ns: save_freshness(core.mapped_inputs))
     if config.metrics:  # imported only when on: otherwise no prometheus_client, no socket
         from vtms_ecu.service.metrics import attach_metrics
 

@@ -46,7 +46,7 @@ from vtms_ecu.supervision.supervisor import (
 )
 from vtms_ecu.vehicle import Vehicle, load_vehicle
 
-from .inputs import Receiver, si_limits
+from .inputs import MappedInputs, Receiver, si_limits
 from .logfmt import RateLimiter
 from .outputs import OUTPUT_NODES, OutputFrames
 from .status import CoreSnapshot, CoreStatus, StartHook
@@ -174,6 +174,11 @@ class ServiceCore:
     def on_frame(self, msg: can.Message, t_ns: int) -> bool:
         """Account for one received frame at ``t_ns``; True if its values were used."""
         return self._receiver.on_frame(msg, t_ns)
+
+    @property
+    def mapped_inputs(self) -> MappedInputs:
+        """The input map's frame path (decoder, expressions, poller)."""
+        return self._receiver.inputs
 
     @property
     def polling(self) -> bool:

@@ -13,6 +13,7 @@ import logging
 import math
 from collections.abc import Mapping, MutableMapping
 from dataclasses import dataclass
+from pathlib import Path
 
 import can
 
@@ -26,7 +27,14 @@ from vtms_ecu.vehicle import Vehicle
 from .derive import Derivation
 from .logfmt import RateLimiter
 
-__all__ = ["RECEIVE_COUNTERS", "MappedInputs", "Receiver", "SourceValues", "si_limits"]
+__all__ = [
+    "RECEIVE_COUNTERS",
+    "MappedInputs",
+    "Receiver",
+    "SourceValues",
+    "save_freshness",
+    "si_limits",
+]
 
 #: The counters that every :class:`Receiver` keeps (per message ones come on top).
 RECEIVE_COUNTERS: tuple[str, ...] = (
@@ -68,6 +76,16 @@ class MappedInputs:
             from vtms_ecu.canio.obd import ObdPoller
 
             self.poller = ObdPoller(input_map.obd)
+
+    def freshness(self) -> list[tuple[Path, int]]:
+        """(freshness_file, highest accepted freshness) of each SecOC message that keeps one."""
+        out = []
+        for m in self.input_map.messages:
+            spec = m.protection
+            if spec.profile == "secoc" and spec.freshness_file is not None:  # type: ignore[union-attr]
+                check = self.decoder.checker(m.name)
+                out.append((spec.freshness_file, int(check.latest)))  # type: ignore[union-attr, attr-defined]
+        return out
 
     def receive_ids(self) -> frozenset[int] | None:
         ids = self.decoder.receive_ids()
@@ -227,3 +245,18 @@ def si_limits(input_map: InputMap) -> dict[str, tuple[float, float]]:
 
 
 _MODEL_INPUTS = frozenset(INPUT_GROUP) - {"engine_running"}
+
+
+def save_freshness(inputs: MappedInputs) -> None:
+    """Write each SecOC message's highest accepted freshness to its file (atomically, 600),
+    so that frames recorded before a restart stay rejected after it."""
+    import os
+
+    for path, value in inputs.freshness():
+        tmp = path.with_name(path.name + ".tmp")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w", encoding="ascii") as f:
+            f.write(f"{value}\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
