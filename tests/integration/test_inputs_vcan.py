@@ -162,6 +162,7 @@ def test_the_daemon_polls_over_isotp_and_counts_the_bad_answers(obd_session):
         # 5 Hz less every tenth request; in the guest (one CPU for the ECU, the daemon and
         # candump) 2.75/s was seen on a loaded host. The host figure: docs/inputs.md.
         rate = int(counts[f"obd.pid.{pid}"]) / LIVE_S
+        print(f"obd poll on vcan0: PID 0x{pid} {rate:.2f} /s")  # docs/inputs.md quotes it
         assert rate >= 2.0, (pid, rate)
     assert "obd.pid.46" not in counts  # the car has no ambient PID: never asked
 

@@ -87,8 +87,8 @@ PIDS: dict[int, Pid] = {
 
 
 def source_name(pid: int) -> str:
-    """The supervision's source name of a polled PID (``OBD.0C``)."""
-    return f"OBD.{pid:02X}"
+    """The supervision's source name of a polled PID (``OBD_0C``, as in rx.OBD_0C.implausible)."""
+    return f"OBD_{pid:02X}"
 
 
 @dataclass(frozen=True)
