@@ -222,6 +222,10 @@ class MappedDecoder:
     def checker(self, message_name: str) -> FrameCheck:
         return self._by_name[message_name].check
 
+    def is_input(self, arbitration_id: int, is_extended: bool = False) -> bool:
+        """True if a mapped message has this ID (the frame would be decoded)."""
+        return self._find(arbitration_id, is_extended) is not None
+
     def _find(self, arbitration_id: int, is_extended: bool) -> _Receiver | None:
         receiver = self._exact.get((arbitration_id, is_extended))
         if receiver is not None or not is_extended or not self._by_pgn:

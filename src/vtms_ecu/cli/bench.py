@@ -1,11 +1,18 @@
-"""`vtms-ecu bench [SUITE] [--json]`: measure speed and memory against the targets."""
+"""`vtms-ecu bench [SUITE] [--json] [--write-docs FILE]`: measure against the targets.
+
+`--write-docs` also writes the report as the Markdown results file that the documentation
+includes (docs/measured/SUITE.md), with the command line and commit it comes from.
+"""
 
 from __future__ import annotations
 
 import argparse
 import importlib
 import json
+import os
+import shlex
 import sys
+from pathlib import Path
 
 # Suite name -> "module:function"; the function takes quick: bool and returns a Report.
 BENCHMARKS: dict[str, str] = {
@@ -17,7 +24,18 @@ BENCHMARKS: dict[str, str] = {
     "recordings": "vtms_ecu.replay.bench_recordings:run",
     "calibration": "vtms_ecu.calibration.bench:run",
     "fleet": "vtms_ecu.fleet.bench:run",
+    "install": "vtms_ecu.install_bench:run",
+    "plant": "vtms_ecu.sim.bench:run",
 }
+
+# Environment variables that change what a suite measures: a results file names those set.
+MEASURING_ENV = (
+    "VTMS_BENCH_MATRIX",
+    "VTMS_BENCH_RT_PRIORITY",
+    "VTMS_CALIBRATION_WORKERS",
+    "NPY_DISABLE_CPU_FEATURES",
+    "OPENBLAS_CORETYPE",
+)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -35,7 +53,26 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         choices=("contract", "j1939", "obd2"),
         help="service: the input traffic and map (default: contract)",
     )
+    p.add_argument(
+        "--write-docs",
+        type=Path,
+        metavar="FILE.md",
+        help="also write the figures as a Markdown results file (docs/measured/SUITE.md)",
+    )
     p.set_defaults(run=run)
+
+
+def command_line(args: argparse.Namespace) -> str:
+    """The command that reproduces this run, with the environment that changes it."""
+    env = [f"{k}={shlex.quote(os.environ[k])}" for k in MEASURING_ENV if k in os.environ]
+    words = ["vtms-ecu", "bench", args.suite]
+    if args.quick:
+        words.append("--quick")
+    if args.duration is not None:
+        words += ["--duration", f"{args.duration:g}"]
+    if getattr(args, "source", None) is not None:
+        words += ["--source", args.source]
+    return " ".join([*env, *words])
 
 
 def run(args: argparse.Namespace) -> int:
@@ -47,6 +84,10 @@ def run(args: argparse.Namespace) -> int:
             return 2
         extra["source"] = args.source
     report = getattr(importlib.import_module(module), func)(args.quick, **extra)
+    if args.write_docs is not None:
+        args.write_docs.parent.mkdir(parents=True, exist_ok=True)
+        text = report.to_markdown(command_line(args), args.write_docs, args.quick)
+        args.write_docs.write_text(text)
     if args.json:
         print(json.dumps(report.as_dict()))
     else:

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
-from vtms_ecu.recordings import LOG_FORMATS, PRESETS
+from vtms_ecu.recordings import LOG_FORMATS, PRESET_NAMES
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -17,7 +18,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         + ", ".join(sorted(LOG_FORMATS)),
     )
     p.add_argument("table", help="the measured table (CSV)")
-    p.add_argument("--preset", required=True, choices=sorted(PRESETS))
+    p.add_argument("--preset", required=True, choices=sorted(PRESET_NAMES))
     p.add_argument("--vehicle", help="vehicle file (default: the reference vehicle)")
     p.add_argument("--out", required=True, help="the CAN log to write")
     p.add_argument(
@@ -30,7 +31,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="excess-air ratio for BMEP from air flow (default 1 petrol, 2 diesel)",
     )
     p.add_argument("--dbc", help="DBC file (default: the packaged vtms_ecu.dbc)")
-    p.set_defaults(run=run)
+    p.set_defaults(run=run, requires=("offline",))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -46,6 +47,8 @@ def run(args: argparse.Namespace) -> int:
     vehicle = load_vehicle(args.vehicle)
     db = load_database(args.dbc) if args.dbc else load_database()
     s = import_recording(args.table, args.preset, args.out, vehicle, db, **options)
+    for line in s.repairs:
+        print(f"warning: {line}", file=sys.stderr)
     print(
         f"{args.table} ({args.preset}): {s.rows} rows, {s.duration_s:.1f} s -> {s.frames} frames "
         f"({', '.join(s.messages)}) in {s.out}"

@@ -33,7 +33,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "--log-level",
         dest="service_log_level",
         choices=("debug", "info", "warning", "error"),
-        help="log level of the daemon (default: info)",
+        help="log level of the daemon (default: the global --log-level, else log_level of the "
+        "configuration, else info)",
     )
     p.add_argument("--state-file", type=Path, help="stored model state for warm starts")
     p.add_argument("--save-period", dest="save_period_s", type=float, help="[s] (default 10)")
@@ -76,7 +77,14 @@ def run(args: argparse.Namespace) -> int:
     from vtms_ecu.config import load_config
     from vtms_ecu.service.clock import MonotonicClock
     from vtms_ecu.service.core import ServiceCore
-    from vtms_ecu.service.daemon import BusLink, BusSpec, Daemon, open_bus, set_realtime_priority
+    from vtms_ecu.service.daemon import (
+        BusLink,
+        BusSpec,
+        Daemon,
+        ReceiveTime,
+        open_bus,
+        set_realtime_priority,
+    )
     from vtms_ecu.service.logfmt import kv
     from vtms_ecu.service.notify import Notifier
 
@@ -89,12 +97,17 @@ def run(args: argparse.Namespace) -> int:
         "inputs": args.inputs,
         "vehicle": args.vehicle,
         "dt_s": args.dt_s,
-        "log_level": args.service_log_level,
+        # `vtms-ecu --log-level X run` and `vtms-ecu run --log-level X` are both the command line
+        "log_level": args.service_log_level or args.log_level,
         "state_file": args.state_file,
         "save_period_s": args.save_period_s,
     }
     config = load_config(args.config, cli=cli)
     logging.getLogger().setLevel(config.log_level.upper())
+    if config.metrics:  # before the bus opens: a missing extra is a start-up error
+        from vtms_ecu.extras import require
+
+        require("metrics", "vtms-ecu run with metrics = true")
     stop = threading.Event()
     install_stop_handlers(stop)
     core = ServiceCore.from_config(config)
@@ -105,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
     if not 0 <= args.rt_priority <= 99:
         raise ConfigError(f"--rt-priority: {args.rt_priority} outside [0, 99]")
     set_realtime_priority(args.rt_priority)
-    daemon = Daemon(core, link, clock, notifier=Notifier())
+    daemon = Daemon(core, link, clock, notifier=Notifier(), receive_time=ReceiveTime())
     from vtms_ecu.service.persist import attach
 
     attach(daemon, config)  # warm start and periodic saves when state_file is configured
@@ -124,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
     if config.metrics:  # imported only when on: otherwise no prometheus_client, no socket
         from vtms_ecu.service.metrics import attach_metrics
 
-        attach_metrics(daemon, config.metrics_port)
+        attach_metrics(daemon, config.metrics_port, config.metrics_address)
     until = None
     if args.duration is not None:
         until = clock.now_ns() + round(args.duration * 1e9)

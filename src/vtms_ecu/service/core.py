@@ -8,12 +8,17 @@ due at that time. The same frames and times give the same outputs, bit for bit.
 Per frame: E2E check and decode, SI conversion, then the supervisor's verdict
 (:mod:`vtms_ecu.service.inputs`). Per tick: the supervisor's verdict (faults, mode, qualifiers,
 model inputs with substitutes), one model step over the time since the previous tick, and the
-outputs ``VirtualTemps``/``VirtualTempStatus`` when their DBC cycle time is due
-(:mod:`vtms_ecu.service.outputs`).
+outputs ``VirtualTemps``/``VirtualTempStatus``/``VirtualTempSigma`` when their DBC cycle time
+is due (:mod:`vtms_ecu.service.outputs`). Each step's sigma of every output (the observer's
+covariance with the vehicle file's parameter uncertainty, plus its structure error) goes to
+the supervision, which degrades an output whose sigma is above its limit.
 
 Before the supervision leaves INIT the model does not run: the frames carry the cold-start
-temperature estimate with qualifier NotAvailable. A model state that is not finite or leaves
-its bounds is re-initialised (and reported to the supervisor: ModelStateInvalid, fallback).
+temperature estimate with qualifier NotAvailable and no sigma. A model started without a
+trusted state on an engine that may have run gets the uncertainty of not knowing how far its
+metal leads the coolant (:meth:`ServiceCore.start_std_K`). A model state that is not finite or
+leaves its bounds is re-initialised (and reported to the supervisor: ModelStateInvalid,
+fallback).
 """
 
 from __future__ import annotations
@@ -33,11 +38,15 @@ from vtms_ecu.canio.units import K_to_degc
 from vtms_ecu.config import ServiceConfig
 from vtms_ecu.errors import ConfigError
 from vtms_ecu.inputmap import InputMap, load_input_map
+from vtms_ecu.model.cooldown import CoolDown
+from vtms_ecu.model.linalg import FloatArray
 from vtms_ecu.model.network import Inputs, Model, State
 from vtms_ecu.model.observer import Observer, hot_state, reinitialise
+from vtms_ecu.model.output_sigma import OutputSigma
 from vtms_ecu.model.params import ENGINE_OUTLET, N_NODES
 from vtms_ecu.supervision.inputs import InputSource
 from vtms_ecu.supervision.model_monitor import ModelCheck
+from vtms_ecu.supervision.sigma import NOT_AVAILABLE, OutputSigmas, SigmaRule
 from vtms_ecu.supervision.supervisor import (
     Qualifiers,
     SupervisionParams,
@@ -62,9 +71,14 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 _NS = 1_000_000_000
+#: A pause of the inputs longer than this is a discontinuity when driving the core from
+#: recorded frames (the same default as the log readers' limit).
+GAP_LIMIT_S = 10.0
 
 #: Bounds of every node of a sane model state [K]: far beyond any engine, short of nonsense.
 STATE_BOUNDS_K = (150.0, 2000.0)
+#: A start whose coolant is this close to the ambient is a soaked engine: no node leads it.
+SOAKED_WITHIN_K = 5.0
 _INVALID = ModelCheck(math.nan, False, False, math.nan, math.nan)
 
 
@@ -106,19 +120,13 @@ class ServiceCore:
         self.period_ns = round(dt * _NS)
         self.dt_s = self.period_ns / _NS
         self._model = Model(vehicle.thermal)
-        self._observer = Observer(self._model)  # state correction from the coolant sensor
+        # State correction from the coolant sensor; its covariance carries the parameters' part.
+        self._observer = Observer(self._model, uncertainty=vehicle.uncertainty)
+        self._output_sigma = OutputSigma(vehicle.uncertainty)
         self._supervision_params = supervision or supervision_params_for(vehicle)
-        self._supervisor = Supervisor(
-            cycle_times_ns={},
-            limits=si_limits(inputs),
-            params=self._supervision_params,
-            sources=input_sources(inputs),
-            constants={
-                spec.quantity: spec.constant
-                for spec in inputs.inputs.values()
-                if spec.via == "constant"
-            },
-        )
+        self._sigma_rule = SigmaRule.from_limits(vehicle.uncertainty.limits_K)
+        self._supervisor = self._new_supervisor()
+        self._cooldown: CoolDown | None = None
         self._outputs = OutputFrames(db, self.period_ns)
         self._limiter = RateLimiter(_log)
         self._count: dict[str, int] = {}
@@ -132,6 +140,8 @@ class ServiceCore:
                     "model.steps",
                     "model.start",
                     "model.reinit",
+                    "gap.cool_down",
+                    "gap.restart",
                     "tx.encode_error",
                     *self._outputs.counter_keys,
                 ),
@@ -146,8 +156,12 @@ class ServiceCore:
         self._last_tick_ns: int | None = None
         self._lag_ns = 0
         self._external_faults = FaultFlag(0)
+        self._published: dict[int, can.Message] = {}  # frame ID -> latest frame published
+        self._innovation_K = math.nan  # the observer's latest measured - predicted
         self._verdict: TickVerdict | None = None
         self._temps_K: dict[str, float] = {}
+        self._model_sigma_K: list[float] | None = None  # OutputSigmas order; None: no model
+        self._sigmas_K = NOT_AVAILABLE
         self._start_hook: StartHook | None = None
 
     @classmethod
@@ -199,10 +213,16 @@ class ServiceCore:
         return self._latest
 
     def on_data(
-        self, arbitration_id: int, data: bytes | bytearray, t_ns: int, is_extended: bool = False
+        self,
+        arbitration_id: int,
+        data: bytes | bytearray,
+        t_ns: int,
+        is_extended: bool = False,
+        is_fd: bool = False,
     ) -> bool:
-        """:meth:`on_frame` for a bare (ID, payload); never raises on any payload."""
-        return self._receiver.on_data(arbitration_id, data, t_ns, is_extended)
+        """:meth:`on_frame` for a bare (ID, payload); never raises on any payload (a CAN FD
+        frame on an input ID is rejected, ``rx.fd_frame``)."""
+        return self._receiver.on_data(arbitration_id, data, t_ns, is_extended, is_fd)
 
     # ------------------------------------------------------------------ ticks
     def tick(self, t_ns: int, lag_ns: int = 0, deadline_missed: bool = False) -> list[can.Message]:
@@ -230,23 +250,49 @@ class ServiceCore:
             verdict = self._start_hook.adjust(verdict)
         self._verdict = verdict
         self._temps_K = self._outputs.published_temps(self._state, verdict)
-        return self._outputs.due(
+        self._sigmas_K = self._outputs.published_sigmas(self._model_sigma_K, verdict)
+        frames = self._outputs.due(
             t_ns,
             verdict,
             self._temps_K,
+            self._sigmas_K,
             self._external_faults,
             self._lag_ns,
             self._count,
             self._limiter,
         )
+        for frame in frames:
+            self._published[frame.arbitration_id] = frame
+        return frames
+
+    def published(self) -> tuple[can.Message, ...]:
+        """The latest frame of each output message, as published (for metrics and views,
+        which decode them with the DBC as any receiver would)."""
+        return tuple(self._published.values())
+
+    def observer_figures(self) -> dict[str, float]:
+        """The observer now: ``innovation_K`` (latest measured - predicted; NaN open loop),
+        ``heat_bias`` (estimated relative wall-heat error), ``updates`` and ``rejected``."""
+        obs = self._observer
+        return {
+            "innovation_K": self._innovation_K,
+            "heat_bias": float(obs.theta),
+            "updates": float(obs.updates),
+            "rejected": float(obs.rejected),
+        }
 
     def _start_model(self, verdict: TickVerdict, t_ns: int) -> None:
         self._count["model.start"] += 1
         restored, self._restored = self._restored, None
         if restored is None and self._start_hook is not None:
             restored = self._start_hook.initial_state(verdict, t_ns)
-        self._state = restored if restored is not None else State.uniform(verdict.initial_temp_K)
-        self._observer.reset()
+        if restored is not None:
+            self._state = restored
+            self._observer.reset()
+        else:
+            self._state = State.uniform(verdict.initial_temp_K)
+            self._observer.reset(std_K=self.start_std_K(verdict))
+        self._update_sigma(self._state)
         _log.info(
             "model_started restored=%s initial_degC=%.1f",
             restored is not None,
@@ -268,6 +314,7 @@ class ServiceCore:
             self._reinit(verdict, t_ns, f"step failed: {exc}")
             return self._supervisor.on_model(t_ns, _INVALID)
         self._count["model.steps"] += 1
+        self._innovation_K = float(observed.innovation_K)
         state, info = observed.state, observed.info
         temps = state.temps_K
         lo, hi = STATE_BOUNDS_K
@@ -277,6 +324,7 @@ class ServiceCore:
         ):
             self._reinit(verdict, t_ns, "state not finite or out of bounds")
             return self._supervisor.on_model(t_ns, _INVALID)
+        sigma = self._update_sigma(state, dt_s)
         final = self._supervisor.on_model(
             t_ns,
             ModelCheck.from_step(
@@ -287,6 +335,7 @@ class ServiceCore:
                 info.rejected_J,
                 info.stored_J,
                 float(temps[ENGINE_OUTLET]),
+                OutputSigmas(*sigma),
             ),
         )
         if final.reinit_K is not None:
@@ -296,9 +345,12 @@ class ServiceCore:
             )
             if final.reinit_from_scratch:
                 state = self._hot_state(final.reinit_K, inputs)
+                self._observer.reset(std_K=self._lead_std_K(state))
             else:
+                # Shifted onto the sensor: the metal's lead is as uncertain as it was.
                 state = reinitialise(state, final.reinit_K)
-            self._observer.reset(keep_heat_bias=not final.reinit_from_scratch)
+                self._observer.reset(keep_heat_bias=True, std_K=self._node_std_K())
+            self._update_sigma(state)
         if self._start_hook is not None:
             self._start_hook.after_step(self._state, state, inputs, dt_s)  # type: ignore[arg-type]
         self._state = state
@@ -308,8 +360,106 @@ class ServiceCore:
         self._count["model.reinit"] += 1
         self._supervisor.report_model_invalid(t_ns)
         self._state = self._hot_state(verdict.initial_temp_K, Inputs(**verdict.inputs))  # type: ignore[arg-type]
-        self._observer.reset()
+        self._observer.reset(std_K=self._lead_std_K(self._state))
+        self._update_sigma(self._state)
         self._limiter.log(logging.ERROR, "model_reinit", t_ns, "model_reinit", reason=reason)
+
+    # ------------------------------------------------------------------ discontinuities
+    def bridge_gap(self, gap_s: float | None) -> str:
+        """Continue after the inputs stopped for ``gap_s`` (None: unknown, a clock reset),
+        longer than a replay's limit, as a service started again after that pause.
+
+        With the model running and the engine reported off at the last tick, the pause is
+        a key-off: the state is propagated over it with the exact cool-down
+        (:class:`~vtms_ecu.model.cooldown.CoolDown`) toward the last ambient and the model
+        continues from there (``"cool-down"``). Otherwise nothing is known of the pause and
+        the model starts afresh from the sensor when INIT ends (``"restart"``). Either way
+        supervision and E2E start again and the next tick may be at any later time;
+        counters carry on, the fault statistics do not count the pause.
+        """
+        state, verdict = self._state, self._verdict
+        ambient = verdict.inputs.get("temp_ambient_K") if verdict is not None else None
+        engine_off = verdict is not None and verdict.inputs.get("engine_running") is False
+        resumed: State | None = None
+        if (
+            state is not None
+            and gap_s is not None
+            and engine_off
+            and isinstance(ambient, float)
+            and math.isfinite(ambient)
+        ):
+            if self._cooldown is None:
+                self._cooldown = CoolDown(self._model)
+            resumed = self._cooldown.propagate(state, gap_s, ambient)
+        kind = "cool-down" if resumed is not None else "restart"
+        self._count["gap.cool_down" if resumed is not None else "gap.restart"] += 1
+        statistics = self._supervisor.statistics
+        if self._last_tick_ns is not None:
+            self._supervisor.summary(self._last_tick_ns)  # the last sample, recorded
+            statistics.pause(self._last_tick_ns + self.period_ns)
+        self._supervisor = self._new_supervisor()
+        self._supervisor.statistics = statistics
+        self._receiver.restart(self._supervisor)
+        self._state, self._restored = None, resumed
+        self._last_tick_ns = None
+        self._verdict = None
+        self._observer.reset()
+        self._model_sigma_K = None  # no model until the restart: no sigma
+        _log.info(
+            "discontinuity gap_s=%s action=%s", "unknown" if gap_s is None else f"{gap_s:g}", kind
+        )
+        return kind
+
+    def _new_supervisor(self) -> Supervisor:
+        inputs = self.input_map
+        return Supervisor(
+            cycle_times_ns={},
+            limits=si_limits(inputs),
+            params=self._supervision_params,
+            sources=input_sources(inputs),
+            constants={
+                spec.quantity: spec.constant
+                for spec in inputs.inputs.values()
+                if spec.via == "constant"
+            },
+            sigma_rule=self._sigma_rule,
+        )
+
+    def _update_sigma(self, state: State, dt_s: float = 0.0) -> list[float]:
+        """The outputs' sigmas after a step of ``dt_s`` (0: a new state)."""
+        sigma = self._output_sigma.sigmas_K(self._observer, state.temps_K, dt_s)
+        self._model_sigma_K = sigma
+        return sigma
+
+    def _node_std_K(self) -> FloatArray:
+        return np.sqrt(self._observer.variance(list(range(N_NODES))))
+
+    @staticmethod
+    def _lead_std_K(state: State) -> FloatArray:
+        """A state that errs hot by each node's lead over the engine-out coolant, the truth
+        anywhere below: the RMS error of the lead, lead / sqrt(3)."""
+        temps = state.temps_K
+        lead: FloatArray = np.maximum(temps - float(temps[ENGINE_OUTLET]), 0.0) / math.sqrt(3.0)
+        return lead
+
+    def start_std_K(self, verdict: TickVerdict) -> FloatArray | None:
+        """Initial std of each node of a uniform start at ``verdict.initial_temp_K``.
+
+        A soaked engine (its coolant within SOAKED_WITHIN_K of a measured ambient): None, the
+        observer's default. Otherwise the engine may have run until now: each node may lead
+        the coolant by anything up to its lead at the fallback operating point (full load),
+        RMS lead / sqrt(3) from the uniform start.
+        """
+        ambient = verdict.inputs.get("temp_ambient_K")
+        measured_ambient = "temp_ambient_K" not in verdict.substituted
+        if (
+            measured_ambient
+            and isinstance(ambient, float)
+            and abs(verdict.initial_temp_K - ambient) <= SOAKED_WITHIN_K
+        ):
+            return None
+        hot = self._hot_state(verdict.initial_temp_K, Inputs(**verdict.inputs))  # type: ignore[arg-type]
+        return self._lead_std_K(hot)
 
     def _hot_state(self, temp_K: float, inputs: Inputs) -> State:
         """A state from scratch that errs hot: the metal as hot above ``temp_K`` as at the
@@ -377,6 +527,7 @@ class ServiceCore:
         else:
             self._state = state
             self._observer.reset()
+            self._update_sigma(state)
 
     # ------------------------------------------------------------------ readers
     @property
@@ -407,6 +558,7 @@ class ServiceCore:
             faults=faults,
             qualifiers=v.qualifiers if v is not None else Qualifiers.all(Qualifier.NOT_AVAILABLE),
             temps_K=MappingProxyType(dict(self._temps_K)),
+            sigmas_K=self._sigmas_K,
             loop_lag_ns=self._lag_ns,
             model_running=self._state is not None,
             inputs=MappingProxyType(dict(v.inputs)) if v is not None else MappingProxyType({}),
@@ -438,23 +590,35 @@ def input_sources(input_map: InputMap) -> dict[str, InputSource]:
 
 
 def drive_frames(
-    core: ServiceCore, frames: Iterable[tuple[can.Message, int]], start_ns: int | None = None
+    core: ServiceCore,
+    frames: Iterable[tuple[can.Message, int]],
+    start_ns: int | None = None,
+    max_gap_s: float = GAP_LIMIT_S,
 ) -> Iterator[tuple[int, list[can.Message]]]:
     """Feed time-ordered ``(frame, t_ns)`` to ``core`` with ticks on its period grid.
 
     Ticks fall at ``start_ns + k * period_ns`` (``start_ns`` defaults to the first frame's
     time); a frame at exactly a tick time is fed before that tick. Yields ``(tick_ns,
     output frames)`` for every tick up to the first grid time at or after the last frame.
-    This is how replay and tests drive the core with frame timestamps.
+    A frame more than ``max_gap_s`` after the previous one (or the start) is a discontinuity
+    (:meth:`ServiceCore.bridge_gap`): the grid restarts at it, so the ticks are bounded by
+    the frames, never by the span of their times. This is how tests drive the core with
+    frame timestamps.
     """
     period = core.period_ns
+    limit_ns = round(max_gap_s * _NS)
     next_ns = start_ns
+    last_ns = start_ns
     for msg, t_ns in frames:
         if next_ns is None:
+            next_ns = t_ns
+        elif last_ns is not None and t_ns - last_ns > limit_ns:
+            core.bridge_gap((t_ns - last_ns) / _NS)
             next_ns = t_ns
         while next_ns < t_ns:
             yield next_ns, core.tick(next_ns)
             next_ns += period
         core.on_frame(msg, t_ns)
+        last_ns = t_ns
     if next_ns is not None:
         yield next_ns, core.tick(next_ns)

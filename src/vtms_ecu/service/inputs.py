@@ -44,6 +44,7 @@ RECEIVE_COUNTERS: tuple[str, ...] = (
     "rx.not_input",
     "rx.error_frame",
     "rx.remote_frame",
+    "rx.fd_frame",
 )
 
 
@@ -97,6 +98,13 @@ class MappedInputs:
         extra = self.poller.spec.can_filters() if self.poller is not None else []
         return [*self.decoder.can_filters(), *extra]
 
+    def is_input(self, arbitration_id: int, is_extended: bool = False) -> bool:
+        """True if a frame with this ID is one the map reads (a message or a poll response)."""
+        poller = self.poller
+        if poller is not None and poller.is_response(arbitration_id, is_extended):
+            return True
+        return self.decoder.is_input(arbitration_id, is_extended)
+
     def on_data(
         self, arbitration_id: int, data: bytes | bytearray, t_ns: int, is_extended: bool = False
     ) -> list[SourceValues] | None:
@@ -146,13 +154,20 @@ class Receiver:
             if any(f.missing_from_raw is not None for f in m.signals)
         }
         #: Time of the last used frame of each input source [ns]; None: never.
-        self.last_used_ns: dict[str, int | None] = dict.fromkeys(input_map.sources())
+        self._sources = tuple(input_map.sources())
+        self.last_used_ns: dict[str, int | None] = dict.fromkeys(self._sources)
         #: The latest used value of each model input (SI), for replay's result table.
         self.latest: dict[str, object] = {}
 
     @property
     def counter_keys(self) -> tuple[str, ...]:
         return (*RECEIVE_COUNTERS, *self._implausible.values(), *self._missing.values())
+
+    def restart(self, supervisor: Supervisor) -> None:
+        """Start again with a new supervisor: E2E counters and last-used times forgotten."""
+        self._supervisor = supervisor
+        self.decoder.reset()
+        self.last_used_ns = dict.fromkeys(self._sources)
 
     def on_frame(self, msg: can.Message, t_ns: int) -> bool:
         """Account for one received frame at ``t_ns``; True if its values were used."""
@@ -162,14 +177,35 @@ class Receiver:
         if msg.is_remote_frame:
             self._count["rx.remote_frame"] += 1
             return False
-        return self.on_data(msg.arbitration_id, msg.data, t_ns, msg.is_extended_id)
+        return self.on_data(msg.arbitration_id, msg.data, t_ns, msg.is_extended_id, msg.is_fd)
 
     def on_data(
-        self, arbitration_id: int, data: bytes | bytearray, t_ns: int, is_extended: bool = False
+        self,
+        arbitration_id: int,
+        data: bytes | bytearray,
+        t_ns: int,
+        is_extended: bool = False,
+        is_fd: bool = False,
     ) -> bool:
-        """:meth:`on_frame` for a bare (ID, payload); never raises on any payload."""
+        """:meth:`on_frame` for a bare (ID, payload); never raises on any payload.
+
+        The input messages are classic CAN frames: a CAN FD frame on an input ID is counted
+        (``rx.fd_frame``) and rejected whatever its length, never decoded as a classic one.
+        """
         count = self._count
         count["rx.total"] += 1
+        if is_fd and self.inputs.is_input(arbitration_id, is_extended):
+            count["rx.fd_frame"] += 1
+            count["rx.rejected"] += 1
+            self._limiter.log(
+                logging.WARNING,
+                ("fd", arbitration_id),
+                t_ns,
+                "frame_rejected",
+                id=f"0x{arbitration_id:03X}",
+                status="can_fd_on_classic_id",
+            )
+            return False
         delivered = self.inputs.on_data(arbitration_id, data, t_ns, is_extended)
         if delivered is None:
             count["rx.not_input"] += 1

@@ -43,6 +43,9 @@ Rules (the fallback table in the README lists them with their detection times):
   target of the last ``recovery_s`` (hysteresis). Qualifiers follow the mode (INIT 3, NORMAL 0,
   DEGRADED 1, FALLBACK 2); while the sensor is not plausible ``CoolantTempEngineOutModel`` is
   its substitute (qualifier 2).
+* **uncertainty** (:mod:`~vtms_ecu.supervision.sigma`, with a ``sigma_rule``): an output whose
+  latest sigma (:attr:`ModelCheck.sigma_K`) is above its limit, or that has none yet, is at
+  least Degraded.
 """
 
 from __future__ import annotations
@@ -71,6 +74,7 @@ from vtms_ecu.supervision.inputs import (
     is_number,
 )
 from vtms_ecu.supervision.model_monitor import ModelCheck, ModelMonitor
+from vtms_ecu.supervision.sigma import OutputSigmas, SigmaRule
 from vtms_ecu.supervision.verdicts import (
     QUALIFIER_OF_MODE,
     FrameVerdict,
@@ -148,7 +152,8 @@ class Supervisor:
     limits (``engine_running``) are not range-checked. ``sources`` (default: the contract's
     three messages at ``cycle_times_ns``) says where each input comes from; ``constants``
     holds the inputs an input map fixes (a mechanical pump, no fan signal, a fixed ambient:
-    the last one counts as a substitute).
+    the last one counts as a substitute). ``sigma_rule`` None: the qualifiers follow the mode
+    and the faults alone (no model reports a sigma).
     """
 
     cycle_times_ns: Mapping[str, int]
@@ -156,6 +161,7 @@ class Supervisor:
     params: SupervisionParams
     sources: Mapping[str, InputSource] | None = None
     constants: Mapping[str, SiValue] = field(default_factory=dict)
+    sigma_rule: SigmaRule | None = None
     statistics: FaultStatistics = field(init=False, default_factory=FaultStatistics)
     _messages: dict[str, _Message] = field(init=False)
     _inputs_of: dict[str, tuple[str, ...]] = field(init=False)
@@ -176,6 +182,7 @@ class Supervisor:
     _prev_out_K: float | None = field(init=False, default=None)
     _model_path_K: float = field(init=False, default=0.0)
     _last: TickVerdict | None = field(init=False, default=None)
+    _sigma: OutputSigmas | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
         p = self.params
@@ -383,6 +390,7 @@ class Supervisor:
         if raw is not None:
             self._frozen.update(t_ns, raw, self._model_path_K, flowing)
         measured = tick.measurement_K
+        self._sigma = check.sigma_K
         status = self._monitor.update(t_ns, check, measured)
         self._divergence = status.divergence_active
         faults = tick.faults
@@ -444,7 +452,10 @@ class Supervisor:
         ):
             coolant_q = Qualifier.SUBSTITUTE
         margin = self.params.fallback_valve_bridge_margin_K if mode is ServiceMode.FALLBACK else 0.0
-        return mode, Qualifiers(base, base, max(base, coolant_q)), margin
+        coolant_q = max(base, coolant_q)
+        if self.sigma_rule is None:
+            return mode, Qualifiers(base, base, coolant_q, base), margin
+        return mode, self.sigma_rule.qualifiers((base, base, coolant_q, base), self._sigma), margin
 
     def _usable(self, name: str, t_ns: int, faults: int, blocking: int) -> bool:
         s = self._signals[name]
