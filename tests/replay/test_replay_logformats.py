@@ -9,7 +9,7 @@ import can
 import pytest
 
 from vtms_ecu.errors import DataError
-from vtms_ecu.recordings import LOG_FORMATS, ReadStats, read_frames, write_log
+from vtms_ecu.recordings import LOG_FORMATS, LOG_SUFFIXES, ReadStats, read_frames, write_log
 from vtms_ecu.recordings.frames import Frame
 
 WRITABLE = [".log", ".blf", ".asc", ".trc", ".csv", ".mf4"]
@@ -33,6 +33,10 @@ def logs(tmp_path_factory, traffic):
 
 def test_every_python_can_reader_is_registered():
     assert set(can.io.player.MESSAGE_READERS) <= set(LOG_FORMATS)
+
+
+def test_the_suffixes_the_help_lists_are_the_registry():
+    assert LOG_SUFFIXES == tuple(sorted(LOG_FORMATS))
 
 
 @pytest.mark.parametrize("suffix", WRITABLE)

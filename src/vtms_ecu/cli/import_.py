@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from vtms_ecu.recordings import LOG_FORMATS, PRESET_NAMES
+from vtms_ecu.recordings import LOG_SUFFIXES, PRESET_NAMES
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -15,7 +15,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         description="Reads TABLE with a preset, estimates BMEP from air flow for the OBD "
         "presets (through the vehicle file), and writes the input messages at their DBC cycle "
         "times with E2E counters and CRCs. Log format by the suffix of --out: "
-        + ", ".join(sorted(LOG_FORMATS)),
+        + ", ".join(LOG_SUFFIXES),
     )
     p.add_argument("table", help="the measured table (CSV)")
     p.add_argument("--preset", required=True, choices=sorted(PRESET_NAMES))

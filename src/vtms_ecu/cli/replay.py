@@ -8,14 +8,14 @@ from pathlib import Path
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    from vtms_ecu.recordings.logformats import LOG_FORMATS
+    from vtms_ecu.recordings import LOG_SUFFIXES
 
     p = sub.add_parser(
         "replay",
         help="replay CAN logs through the service (results table) or onto a bus (--to-bus)",
         description="Feeds the frames of the logs (in sequence) through the same service core "
         "as the daemon, clock driven by the frame timestamps, as fast as possible. Formats by "
-        "suffix: " + ", ".join(sorted(LOG_FORMATS)) + " (optionally .gz).",
+        "suffix: " + ", ".join(LOG_SUFFIXES) + " (optionally .gz).",
     )
     p.add_argument("logs", nargs="+", metavar="LOG")
     p.add_argument("--config", help="service configuration TOML (dbc, vehicle, dt_s)")

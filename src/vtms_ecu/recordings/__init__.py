@@ -28,6 +28,7 @@ if TYPE_CHECKING:
 __all__ = [
     "GENERIC_COLUMNS",
     "LOG_FORMATS",
+    "LOG_SUFFIXES",
     "OPTIONAL_COLUMNS",
     "PHYSICAL_RANGES",
     "PRESETS",
@@ -46,6 +47,9 @@ __all__ = [
 
 #: The names of :data:`PRESETS`, known without importing pandas (for the CLI's help).
 PRESET_NAMES: tuple[str, ...] = ("generic", "carobd", "kit-seat-leon")
+#: The suffixes of :data:`LOG_FORMATS`, known without importing python-can (whose log
+#: readers import asammdf and pandas when installed) for the CLI's help.
+LOG_SUFFIXES: tuple[str, ...] = (".asc", ".blf", ".csv", ".db", ".log", ".mf4", ".trc")
 
 # Name -> submodule. Imported on first use, so that reading and writing CAN logs (the core
 # install) never imports pandas, which only the tables need (the offline extra).
