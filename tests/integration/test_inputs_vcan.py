@@ -19,7 +19,7 @@ import pandas as pd
 import pytest
 from test_service_vcan import Proc
 
-from vtms_ecu.canio.dbc import load_database
+from vtms_ecu.canio.dbc import SIGMA_SIGNALS, load_database, not_available_value
 
 pytestmark = [
     pytest.mark.vcan,
@@ -92,19 +92,29 @@ def _until(live: pd.DataFrame, bits: int) -> pd.DataFrame:
 
 
 def _outputs(log: Path) -> pd.DataFrame:
-    """The daemon's published VirtualTemps/VirtualTempStatus in candump's log, by time."""
+    """The daemon's published VirtualTemps/VirtualTempStatus in candump's log, by time, with
+    the latest VirtualTempSigma before them (NaN: none yet; NotAvailable as NaN too)."""
     db = load_database()
     temps = db.get_message_by_name("VirtualTemps")
     status = db.get_message_by_name("VirtualTempStatus")
+    sigma = db.get_message_by_name("VirtualTempSigma")
     rows = []
     last: dict[str, float] = {}
+    sigmas: dict[str, float] = {name: np.nan for name in SIGMA_SIGNALS.values()}
     for line in log.read_text().splitlines():
         stamp, _iface, frame = line.split()
         can_id, data = frame.split("#")
         if int(can_id, 16) == temps.frame_id:
             last = dict(temps.decode(bytes.fromhex(data)), t=float(stamp.strip("()")))
         elif int(can_id, 16) == status.frame_id and last:
-            rows.append({**last, **status.decode(bytes.fromhex(data), decode_choices=False)})
+            decoded = status.decode(bytes.fromhex(data), decode_choices=False)
+            rows.append({**last, **decoded, **sigmas})
+        elif int(can_id, 16) == sigma.frame_id:
+            decoded = sigma.decode(bytes.fromhex(data), decode_choices=False)
+            for name in SIGMA_SIGNALS.values():
+                na = not_available_value(sigma.get_signal_by_name(name))
+                value = float(decoded[name])
+                sigmas[name] = np.nan if na is not None and np.isclose(value, na) else value
     return pd.DataFrame(rows)
 
 
@@ -203,9 +213,11 @@ def test_the_live_poll_matches_the_import_of_the_same_recording(obd_session, tmp
     both = t_rec >= reference["time_s"].iloc[0] + t_cut
     assert both.sum() >= 100
     errors = {}
+    abs_errors = {}
     for name in ("CoolantTempEngineOutModel", "ValveBridgeTemp"):
         ref = np.interp(t_rec[both], reference["time_s"] + t_cut, reference[name])
         err = np.abs(live[name].to_numpy()[both] - ref)
+        abs_errors[name] = err
         errors[name] = (float(np.median(err)), float(np.max(err)))
     # The same drive, sampled differently: the daemon polls each PID at 5 Hz (every tenth
     # answer dropped, 30 ms late) and holds it, import interpolates between the ~1 s rows of
@@ -216,9 +228,25 @@ def test_the_live_poll_matches_the_import_of_the_same_recording(obd_session, tmp
     # 3.6 K; coolant 0.6 K median in another run).
     assert errors["CoolantTempEngineOutModel"][0] <= 1.0, errors
     assert errors["CoolantTempEngineOutModel"][1] <= 2.0, errors
-    assert errors["ValveBridgeTemp"][0] <= 3.0, errors
-    assert errors["ValveBridgeTemp"][1] <= 6.0, errors
-    print("import vs live poll, median and max |error| [K]:", errors)
+    # Started mid-drive without a stored state, the model does not know how far the metal
+    # leads the coolant: the valve bridge starts with a sigma of tens of K and Degraded, and
+    # the observer resolves the lead from the coolant, which the two runs sample differently.
+    # So where the daemon publishes it Valid the limits are 3 K (median) and 6 K (as measured
+    # before the sigma: 0.8 and 3.6 K); everywhere it agrees within 2 sigma of what the daemon
+    # publishes with it (the import's run carries the same uncertainty).
+    err = abs_errors["ValveBridgeTemp"]
+    vb_sigma = live["ValveBridgeTempSigma"].to_numpy()[both]
+    assert np.isfinite(vb_sigma).all(), "no sigma published with a running model"
+    assert (err <= 2.0 * vb_sigma).all(), (errors, float(np.max(err / vb_sigma)))
+    valid = live["ValveBridgeTempQual"].to_numpy()[both] == 0
+    if valid.sum() >= 10:  # enough Valid ticks for a median
+        assert float(np.median(err[valid])) <= 3.0, errors
+        assert float(np.max(err[valid])) <= 6.0, errors
+    print(
+        "import vs live poll, median and max |error| [K]:", errors,
+        "valve bridge sigma median [K]:", float(np.median(vb_sigma)),
+        "Valid ticks:", int(valid.sum()),
+    )  # fmt: skip
 
 
 def test_candumps_log_of_the_poll_replays_to_the_live_results(obd_session, tmp_path):
