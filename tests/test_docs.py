@@ -276,7 +276,7 @@ def test_each_benchmark_writes_the_figures_the_docs_show(suite: str) -> None:
 def test_the_site_builds_strict(tmp_path: Path) -> None:
     # --strict: a broken link, a missing anchor or included file, a page left out of the nav fail.
     result = subprocess.run(
-        [sys.executable, "-m", "mkdocs", "build", "--strict", "-q", "-f",
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "-f",
          str(ROOT / ".ci" / "mkdocs.yml"), "--site-dir", str(tmp_path / "site")],
         capture_output=True, text=True, cwd=tmp_path, timeout=120,
     )  # fmt: skip
