@@ -37,6 +37,7 @@ nav:
       - Metrics: metrics.md
   - Controls developers:
       - The CAN contract: can-contract.md
+      - Inputs from the vehicle's own bus: inputs.md
       - Plausibility and fallback: supervision.md
       - The uncertainty of each output: sigma.md
       - Warm start and the state file: warm-start.md

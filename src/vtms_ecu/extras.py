@@ -22,6 +22,8 @@ EXTRAS: dict[str, tuple[str, ...]] = {
     "fleet": ("distributed", "dask"),
     "mf4": ("asammdf",),
     "metrics": ("prometheus_client",),
+    "secoc": ("cryptography",),
+    "obd": ("isotp",),
 }
 
 

@@ -11,6 +11,7 @@ import importlib
 import json
 import os
 import shlex
+import sys
 from pathlib import Path
 
 # Suite name -> "module:function"; the function takes quick: bool and returns a Report.
@@ -49,6 +50,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     )
     p.add_argument("--duration", type=float, help="run length [s] of timed suites (service: 600)")
     p.add_argument(
+        "--source",
+        choices=("contract", "j1939", "obd2"),
+        help="service: the input traffic and map (default: contract)",
+    )
+    p.add_argument(
         "--write-docs",
         type=Path,
         metavar="FILE.md",
@@ -66,12 +72,19 @@ def command_line(args: argparse.Namespace) -> str:
         words.append("--quick")
     if args.duration is not None:
         words += ["--duration", f"{args.duration:g}"]
+    if getattr(args, "source", None) is not None:
+        words += ["--source", args.source]
     return " ".join([*env, *words])
 
 
 def run(args: argparse.Namespace) -> int:
     module, func = BENCHMARKS[args.suite].split(":")
-    extra = {"duration_s": args.duration} if args.duration is not None else {}
+    extra: dict[str, object] = {"duration_s": args.duration} if args.duration is not None else {}
+    if args.source is not None:
+        if args.suite != "service":
+            print("error: --source is for the service suite", file=sys.stderr)
+            return 2
+        extra["source"] = args.source
     if args.hours is not None:
         extra["hours"] = args.hours
     report = getattr(importlib.import_module(module), func)(args.quick, **extra)

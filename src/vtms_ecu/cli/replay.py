@@ -8,19 +8,24 @@ from pathlib import Path
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    from vtms_ecu.recordings.logformats import LOG_FORMATS
+    from vtms_ecu.recordings import LOG_SUFFIXES
 
     p = sub.add_parser(
         "replay",
         help="replay CAN logs through the service (results table) or onto a bus (--to-bus)",
         description="Feeds the frames of the logs (in sequence) through the same service core "
         "as the daemon, clock driven by the frame timestamps, as fast as possible. Formats by "
-        "suffix: " + ", ".join(sorted(LOG_FORMATS)) + " (optionally .gz).",
+        "suffix: " + ", ".join(LOG_SUFFIXES) + " (optionally .gz).",
     )
     p.add_argument("logs", nargs="+", metavar="LOG")
     p.add_argument("--config", help="service configuration TOML (dbc, vehicle, dt_s)")
     p.add_argument("--vehicle", help="vehicle file (overrides the configuration)")
     p.add_argument("--dbc", help="DBC file (overrides the configuration)")
+    p.add_argument(
+        "--inputs",
+        help="input map the logs are decoded with (TOML file or packaged map: vtms_ecu, j1939,"
+        " obd2; overrides the configuration)",
+    )
     p.add_argument("--state-file", help="start from this stored model state")
     p.add_argument(
         "--out",
@@ -111,7 +116,12 @@ def run(args: argparse.Namespace) -> int:
             f"error: --max-gap {args.max_gap} is not a positive number of seconds", file=sys.stderr
         )
         return 2
-    cli = {"vehicle": args.vehicle, "dbc": args.dbc, "state_file": args.state_file}
+    cli = {
+        "vehicle": args.vehicle,
+        "dbc": args.dbc,
+        "inputs": args.inputs,
+        "state_file": args.state_file,
+    }
     config = load_config(args.config, cli=cli)
     core = ServiceCore.from_config(config)
     if config.state_file is not None:

@@ -22,6 +22,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     add_bus_arguments(p)
     p.add_argument("--config", type=Path, help="TOML configuration file")
     p.add_argument("--dbc", help="DBC file (default: the packaged contract)")
+    p.add_argument(
+        "--inputs",
+        help="input map: where the inputs come from (TOML file or packaged map: vtms_ecu,"
+        " j1939, obd2; default: vtms_ecu)",
+    )
     p.add_argument("--vehicle", help="vehicle file (default: the packaged reference vehicle)")
     p.add_argument("--dt", dest="dt_s", type=float, help="model step [s] (default: vehicle's)")
     p.add_argument(
@@ -89,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
         "fd": args.fd,
         "bitrate": args.bitrate,
         "dbc": args.dbc,
+        "inputs": args.inputs,
         "vehicle": args.vehicle,
         "dt_s": args.dt_s,
         # `vtms-ecu --log-level X run` and `vtms-ecu run --log-level X` are both the command line
@@ -116,6 +122,18 @@ def run(args: argparse.Namespace) -> int:
     from vtms_ecu.service.persist import attach
 
     attach(daemon, config)  # warm start and periodic saves when state_file is configured
+    if core.mapped_inputs.freshness():  # SecOC: the freshness must not go back after a restart
+        from vtms_ecu.service.inputs import save_freshness
+
+        saved = [0]
+
+        def freshness_hook(core: ServiceCore, t_ns: int) -> None:
+            if t_ns - saved[0] >= 10 * 1_000_000_000:
+                saved[0] = t_ns
+                save_freshness(core.mapped_inputs)
+
+        daemon.add_tick_hook(freshness_hook)
+        daemon.add_stop_hook(lambda core, t_ns: save_freshness(core.mapped_inputs))
     if config.metrics:  # imported only when on: otherwise no prometheus_client, no socket
         from vtms_ecu.service.metrics import attach_metrics
 
