@@ -206,9 +206,11 @@ def test_outputs_decode_to_sane_values(bus_session) -> None:
             assert 0.0 < values["OilTempModel"] < 60.0
         elif frame_id == sigma.frame_id:
             # The model runs: every output has a sigma (not the raw NotAvailable 819.1 K), the
-            # engine-out coolant, held by its sensor, a small one.
+            # engine-out coolant, held by its sensor, a small one: the start plan's sensor
+            # tolerance (1 K) with the structure term, ~1.5 K, far below the metal's.
             assert all(0.0 < v <= 819.0 for k, v in values.items() if k.endswith("Sigma"))
-            assert values["CoolantTempEngineOutModelSigma"] < 1.5
+            assert values["CoolantTempEngineOutModelSigma"] < 2.5
+            assert values["CoolantTempEngineOutModelSigma"] < values["ValveBridgeTempSigma"]
         else:
             # The mode and the qualifiers agree: Normal only with no fault, and then each
             # qualifier Valid or (its sigma above its limit) Degraded; never Valid otherwise.
