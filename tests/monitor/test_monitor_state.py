@@ -25,18 +25,17 @@ STATUS = {
     "StagnantCoolantTempQual": 0,
     "ValveBridgeTempQual": 1,
     "CoolantTempEngineOutModelQual": 2,
+    "OilTempModelQual": 1,
     "ServiceMode": 2,
     "FaultFlags": int(FaultFlag.COOLANT_SENSOR_FAULT | FaultFlag.LOOP_OVERRUN),
     "LoopLag": 0.3,
 }
-# A message of per-output sigmas as the accuracy work adds it (name and layout of this test's
-# own): two <Temp>Sigma signals and one sigma of something the monitor has never heard of.
+# A message the monitor has never heard of beside the contract's VirtualTempSigma: one sigma
+# that belongs to no temperature (name and layout of this test's own).
 SIGMA_MESSAGE = """
-BO_ 800 VirtualTempSigma: 8 VTMS
- SG_ VirtualTempSigma_CRC : 0|8@1+ (1,0) [0|255] "" VehicleECU
- SG_ VirtualTempSigma_Counter : 8|4@1+ (1,0) [0|14] "" VehicleECU
- SG_ StagnantCoolantTempSigma : 16|8@1+ (0.1,0) [0|25.5] "K" VehicleECU
- SG_ ValveBridgeTempSigma : 24|8@1+ (0.1,0) [0|25.5] "K" VehicleECU
+BO_ 801 ObserverSigma: 8 VTMS
+ SG_ ObserverSigma_CRC : 0|8@1+ (1,0) [0|255] "" VehicleECU
+ SG_ ObserverSigma_Counter : 8|4@1+ (1,0) [0|14] "" VehicleECU
  SG_ HeatBiasSigma : 32|8@1+ (0.01,0) [0|2.55] "" VehicleECU
 """
 
@@ -53,8 +52,8 @@ def sigma_db():
     text = head + "\n" + SIGMA_MESSAGE + sep + tail
     text = text.replace(
         'BA_ "E2EDataID" BO_ 784 4880;',
-        'BA_ "E2EDataID" BO_ 784 4880;\nBA_ "GenMsgCycleTime" BO_ 800 100;\n'
-        'BA_ "E2EDataID" BO_ 800 4896;',
+        'BA_ "E2EDataID" BO_ 784 4880;\nBA_ "GenMsgCycleTime" BO_ 801 100;\n'
+        'BA_ "E2EDataID" BO_ 801 4897;',
     )
     return cantools.database.load_string(text, database_format="dbc")
 
@@ -86,7 +85,7 @@ def test_values_qualifiers_mode_and_faults_by_their_dbc_names(db) -> None:
     assert rows["StagnantCoolantTemp"].qualifier == "Valid"
     assert rows["ValveBridgeTemp"].qualifier == "Degraded"
     assert rows["CoolantTempEngineOutModel"].qualifier == "Substitute"
-    assert rows["OilTempModel"].qualifier is None  # the DBC gives it none
+    assert rows["OilTempModel"].qualifier == "Degraded"  # its own OilTempModelQual
     assert rows["ValveBridgeTemp"].sigma is None  # this DBC has no sigma signals
     assert snap.mode == "Degraded"
     assert snap.faults == ("CoolantSensorFault", "LoopOverrun")
@@ -144,14 +143,20 @@ def test_history_holds_the_last_minutes_one_sample_a_period(db) -> None:
 
 def test_sigma_signals_show_beside_their_temperature_and_unknown_ones_by_name(sigma_db) -> None:
     monitor = OutputMonitor(sigma_db)
-    sigmas = {"StagnantCoolantTempSigma": 0.4, "ValveBridgeTempSigma": 2.1, "HeatBiasSigma": 0.05}
-    t = feed_for(monitor, sigma_db, 1.0, extra={"VirtualTempSigma": sigmas})
+    sigmas = {
+        "StagnantCoolantTempSigma": 0.4,
+        "ValveBridgeTempSigma": 2.1,
+        "CoolantTempEngineOutModelSigma": 0.9,
+        "OilTempModelSigma": 3.3,
+    }
+    extra = {"VirtualTempSigma": sigmas, "ObserverSigma": {"HeatBiasSigma": 0.05}}
+    t = feed_for(monitor, sigma_db, 1.0, extra=extra)
     snap = monitor.snapshot(t)
     rows = {r.name: r for r in snap.temps}
     assert rows["StagnantCoolantTemp"].sigma == pytest.approx(0.4)
     assert rows["ValveBridgeTemp"].sigma == pytest.approx(2.1)
     assert rows["ValveBridgeTemp"].sigma_unit == "K"
-    assert rows["OilTempModel"].sigma is None
+    assert rows["OilTempModel"].sigma == pytest.approx(3.3)
     assert {s.name: s.value for s in snap.signals}["HeatBiasSigma"] == pytest.approx(0.05)
     assert "VirtualTempSigma" in {m.name for m in snap.messages}
     lines = screen(snap, 120, 40)
