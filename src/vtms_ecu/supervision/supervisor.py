@@ -388,7 +388,8 @@ class Supervisor:
 
     def _start_due(self, t_ns: int, faults: int, measured: float | None) -> bool:
         """The start rule (module doc): a plausible coolant, then the other inputs."""
-        if measured is not None and self._messages["CoolantData"].run < 2:
+        coolant = self._source_of.get("temp_coolant_engine_out_K")
+        if measured is not None and coolant is not None and coolant.run < 2:
             measured = None  # one frame is no evidence yet: a frozen sender repeats it
         if measured is None:
             self._first_coolant_ns = None
@@ -407,14 +408,17 @@ class Supervisor:
         """What the start waits for, in a few words ("" once started): for the start log line."""
         if self._initialised:
             return ""
-        m = self._messages["CoolantData"]
+        m = self._source_of.get("temp_coolant_engine_out_K")
+        if m is None:
+            return "a plausible coolant temperature (no source of it in the input map)"
+        source = next(name for name, msg in self._messages.items() if msg is m)
         s = self._signals["temp_coolant_engine_out_K"]
         if m.last_good_ns is None or m.run < 2:
             if m.last_good_ns is not None:
                 why = "not confirmed by a second frame"
             else:
                 why = "frames rejected by E2E" if m.debounce else "no frame yet"
-            return f"a plausible coolant temperature (CoolantData: {why})"
+            return f"a plausible coolant temperature ({source}: {why})"
         if s.implausible:
             seen = f"{s.seen:.2f} K" if is_number(s.seen) else repr(s.seen)
             return (
@@ -423,7 +427,7 @@ class Supervisor:
         if s.faulty(t_ns):
             return "a plausible coolant temperature (it jumped faster than a coolant can)"
         if t_ns - m.last_good_ns > m.timeout_ns:
-            return "a plausible coolant temperature (CoolantData stopped)"
+            return f"a plausible coolant temperature ({source} stopped)"
         missing = [name for name, msg in self._messages.items() if msg.last_good_ns is None]
         wait = self.params.start_inputs_wait_s
         if missing:
