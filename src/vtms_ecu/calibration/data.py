@@ -5,6 +5,8 @@ A recording is read from a table in the `generic` columns (CSV or Parquet):
     time_s, engine_speed_rpm, bmep_bar, vehicle_speed_kmh, ambient_temp_degC
     optional: engine_running, coolant_pump_duty_pct, fan_duty_pct
     measured: coolant_engine_out_degC, coolant_radiator_out_degC, oil_temp_degC
+    reference (test bed): valve_bridge_degC, head_jacket_coolant_degC; any other `*_degC`
+              column through a channel map (column -> model node)
 
 Units are converted to SI here, once (STYLE.md 2). Other import presets (OBD logs, CAN logs
 decoded with the DBC) produce the same columns through `vtms_ecu.replay` when it is available.
@@ -12,6 +14,7 @@ decoded with the DBC) produce the same columns through `vtms_ecu.replay` when it
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +38,8 @@ CHANNELS: dict[str, str] = {
     "coolant_engine_out_degC": "engine_outlet",
     "coolant_radiator_out_degC": "radiator",
     "oil_temp_degC": "oil",
+    "valve_bridge_degC": "valve_bridge",  # thermocouple in the exhaust valve bridge
+    "head_jacket_coolant_degC": "head_jacket",  # thermocouple in the head jacket's coolant
 }
 
 
@@ -118,11 +123,19 @@ def split_at_gaps(
     return pieces
 
 
-def recording_from_frame(df: Any, name: str) -> Recording:
-    """A recording from a pandas DataFrame in the generic columns."""
+def recording_from_frame(
+    df: Any, name: str, channel_map: Mapping[str, str] | None = None
+) -> Recording:
+    """A recording from a pandas DataFrame in the generic columns.
+
+    `channel_map` (column -> node) names further measured columns; each must be in the table.
+    """
     missing = [c for c in REQUIRED if c not in df.columns]
     if missing:
         raise DataError(f"{name}: missing column(s) {', '.join(missing)}")
+    absent = [c for c in (channel_map or {}) if c not in df.columns]
+    if absent:
+        raise DataError(f"{name}: no column {', '.join(absent)} (of --channel-map)")
     if not any(c in df.columns for c in CHANNELS):
         raise DataError(f"{name}: no measured channel (one of {', '.join(CHANNELS)})")
     df = df.sort_values("time_s").drop_duplicates("time_s")
@@ -154,7 +167,8 @@ def recording_from_frame(df: Any, name: str) -> Recording:
         coolant_pump_duty=None if pump is None else pump / 100.0,
         fan_duty=None if fan is None else fan / 100.0,
     )
-    measured = {c: cols[c] + ZERO_DEGC_K for c in CHANNELS if c in cols}
+    names = [*CHANNELS, *(c for c in channel_map or {} if c not in CHANNELS)]
+    measured = {c: cols[c] + ZERO_DEGC_K for c in names if c in cols}
     return Recording(name, trace, measured, cols)
 
 
@@ -183,7 +197,11 @@ def sniff_preset(path: Path) -> str:
 
 
 def read_recording(
-    path: str | Path, preset: str | None = None, vehicle: Any = None, **options: float
+    path: str | Path,
+    preset: str | None = None,
+    vehicle: Any = None,
+    channel_map: Mapping[str, str] | None = None,
+    **options: float,
 ) -> Recording:
     """Read a table (CSV/Parquet) through the import presets into a recording.
 
@@ -203,4 +221,4 @@ def read_recording(
     if preset is None:
         preset = "generic" if p.suffix.lower() in (".parquet", ".pq") else sniff_preset(p)
     df = read_table(p, preset, vehicle, **options)
-    return recording_from_frame(df, p.stem)
+    return recording_from_frame(df, p.stem, channel_map)

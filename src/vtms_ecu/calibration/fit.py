@@ -5,7 +5,15 @@ the daemon runs. Residuals are model minus measurement on a coarse grid (`spacin
 measured channels are slow, and a coarse grid keeps the Jacobian cheap without losing
 information. Stages (thesis ch. 3.3): the warm-up before the thermostat opens fits the heat
 distribution, the hot part the heat rejection to ambient, then the thermostat; a last joint
-pass over all parameters gives the uncertainties and correlations from its Jacobian.
+pass over all parameters gives the uncertainties and correlations from its Jacobian. With
+reference channels (head thermocouples) a fourth stage fits the metal's lead over the coolant.
+
+Each channel's rows are weighted by 1 / (sigma sqrt(n_c)): sigma the residual the channel is
+left with (predicted from the start's Jacobian, at least the sensor's noise) and n_c the
+samples per independent one (the residual's correlation, at least a minute's), so that a
+channel counts its independent samples at its own accuracy. Every fitted parameter adds the
+row (theta - theta0) / sigma_prior of the vehicle file's `[uncertainty]` (log theta for a
+multiplier): a Gaussian prior, and the posterior is the Gauss-Newton covariance of both.
 """
 
 from __future__ import annotations
@@ -18,33 +26,70 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.optimize import least_squares
+from scipy.optimize import least_squares, lsq_linear
 
 from vtms_ecu.calibration import parameters as cp
+from vtms_ecu.calibration.channels import PRODUCTION, Sensor, sensor_response
 from vtms_ecu.calibration.data import CHANNELS, Recording
 from vtms_ecu.calibration.parallel import run_many
+from vtms_ecu.calibration.residuals import acf_sum
 from vtms_ecu.model.effects import Effect, with_effects
 from vtms_ecu.model.linalg import FloatArray
 from vtms_ecu.model.network import Model, State
 from vtms_ecu.model.params import ThermalParams
 from vtms_ecu.model.simulate import Result, simulate
+from vtms_ecu.model.uncertainty import Uncertainty
 
 log = logging.getLogger(__name__)
 
-WARMUP_MARGIN_K = 4.0
-PRIOR_NOISE_K = 0.05  # sensor noise of a good coolant sensor, scale of the prior residuals
-PRIOR_LOG_SIGMA = math.log(2.0)  # a multiplier's prior spread: a factor of two
-PRIOR_SHIFT_SIGMA = {"mass_shift": 0.2, "thermostat_offset_K": 5.0}
+WARMUP_MARGIN_K = 4.0  # warm-up ends this far below the thermostat's first opening point
+NOISE_K = 0.05  # noise of a channel without a sensor record: a good coolant sensor's
+# A channel's residual counts one independent sample per this time at least [s]: a slow
+# temperature's successive samples are not independent (the effect loop's floor, too).
+MIN_CORRELATION_S = 60.0
+# A fit is repeated from its solution with the weights measured there while they differ from
+# those it ran with by more than this factor, at most REWEIGHT_PASSES times.
+REWEIGHT = 1.5
+REWEIGHT_PASSES = 2
 
 
-def _prior(x: FloatArray, names: Sequence[str]) -> FloatArray:
-    out = np.empty(len(names))
-    for i, n in enumerate(names):
-        if n in PRIOR_SHIFT_SIGMA:
-            out[i] = x[i] / PRIOR_SHIFT_SIGMA[n]
-        else:
-            out[i] = math.log(max(x[i], 1e-9)) / PRIOR_LOG_SIGMA
-    return out  # warm-up ends this far below the thermostat's first opening point
+def is_shift(name: str) -> bool:
+    """A shift (0: as the file says, prior in its unit) rather than a multiplier (1)."""
+    return cp.BY_NAME[name].start == 0.0
+
+
+@dataclass(frozen=True)
+class Prior:
+    """The Gaussian prior rows of the fitted parameters: whiten @ u(theta) / sigma.
+
+    u is log(theta) for a multiplier and theta for a shift (theta0: 1 and 0, the file's
+    values); `whiten` is the inverse Cholesky factor of their prior correlation.
+    """
+
+    sigma: FloatArray
+    shift: tuple[bool, ...]
+    whiten: FloatArray
+
+    @classmethod
+    def of(cls, uncertainty: Uncertainty, names: Sequence[str]) -> Prior:
+        index = [uncertainty.names.index(n) for n in names]
+        corr = np.asarray(uncertainty.correlation, dtype=np.float64)[np.ix_(index, index)]
+        chol = np.linalg.cholesky(corr + 1e-12 * np.eye(len(names)))
+        return cls(
+            np.array([uncertainty.std(n) for n in names], dtype=np.float64),
+            tuple(is_shift(n) for n in names),
+            np.linalg.inv(chol),
+        )
+
+    def rows(self, x: FloatArray) -> FloatArray:
+        u = np.array(
+            [
+                v if sh else math.log(max(v, 1e-9))
+                for v, sh in zip(x.tolist(), self.shift, strict=True)
+            ]
+        )
+        out: FloatArray = self.whiten @ (u / self.sigma)
+        return out
 
 
 @dataclass(frozen=True)
@@ -57,6 +102,22 @@ class Setup:
     spacing_s: float = 10.0
     channels: tuple[str, ...] = ("coolant_engine_out_degC",)
     progress: Callable[[str], None] | None = None
+    sensors: Mapping[str, Sensor] = field(default_factory=dict)  # by channel; else CHANNELS
+    uncertainty: Uncertainty = field(default_factory=Uncertainty.default)  # the priors
+
+    def node(self, channel: str) -> str | None:
+        """The model node a measured channel sees (None: not a channel of the model)."""
+        sensor = self.sensors.get(channel)
+        return sensor.node if sensor is not None else CHANNELS.get(channel)
+
+    @property
+    def reference_channels(self) -> tuple[str, ...]:
+        """The fitted channels beyond the production sensors: the reference stage's data."""
+        return tuple(c for c in self.channels if c not in PRODUCTION)
+
+    def stages(self) -> tuple[str, ...]:
+        """The stages this setup runs: the reference stage only with reference channels."""
+        return tuple(s for s in cp.STAGES if s != "reference" or self.reference_channels)
 
     def for_workers(self) -> Setup:
         """The setup as worker processes get it: a progress callback does not travel."""
@@ -97,10 +158,15 @@ def predict(
     result = simulate(model, rec.trace, setup.dt_s, state)
     t = rec.trace.time_s
     out: dict[str, FloatArray] = {}
-    for ch, node in CHANNELS.items():
-        if ch not in rec.measured_K:
+    for ch in rec.measured_K:
+        node = setup.node(ch)
+        if node is None:
             continue
-        temp = np.interp(t, result.time_s, result.node(node))
+        sensor = setup.sensors.get(ch)
+        seen = result.node(node)
+        if sensor is not None and sensor.tau_s > 0.0:
+            seen = sensor_response(result.time_s, seen, sensor.tau_s)
+        temp = np.interp(t, result.time_s, seen)
         for e in cand.effects:
             if e.filters_measurement and e.acts_on == node:
                 temp = e.measure(t, temp, e.values)
@@ -177,8 +243,12 @@ class FitResult:
     uncertainty: dict[str, float] = field(default_factory=dict)
     correlation: dict[str, dict[str, float]] = field(default_factory=dict)
     evaluations: int = 0
-    jac: FloatArray | None = None  # d residual / d fitted, data rows only
-    fun: FloatArray | None = None  # residual at the solution, data rows only
+    jac: FloatArray | None = None  # d residual / d fitted, data rows only, unweighted [K]
+    fun: FloatArray | None = None  # residual at the solution, data rows only, unweighted [K]
+    # The Bayesian posterior of the base parameters (data and prior, `[uncertainty]` units).
+    posterior: dict[str, float] = field(default_factory=dict)
+    posterior_correlation: dict[str, dict[str, float]] = field(default_factory=dict)
+    weights: dict[str, dict[str, float]] = field(default_factory=dict)  # per channel
 
 
 def _grid_masks(
@@ -240,10 +310,74 @@ def plan_residuals(setup: Setup, plan: Plan, cand: Candidate) -> FloatArray:
     return np.concatenate(res) if res else np.zeros(0)
 
 
+def plan_segments(plan: Plan) -> list[tuple[str, int]]:
+    """(channel, rows) of each block of `plan_residuals`'s rows, in their order."""
+    return [(ch, int(mask.sum())) for _, _, masks, _ in plan for ch, mask in masks.items()]
+
+
+@dataclass(frozen=True)
+class ChannelWeight:
+    """How a channel's rows count in a fit: its residual's scale and correlation."""
+
+    sigma_K: float  # the residual the fit expects to leave, at least the sensor's noise
+    noise_K: float
+    correlation_samples: float  # grid samples per independent one
+    samples: int
+
+    @property
+    def weight(self) -> float:
+        return 1.0 / (self.sigma_K * math.sqrt(self.correlation_samples))
+
+    def as_dict(self, spacing_s: float) -> dict[str, float]:
+        return {
+            "sigma_K": round(self.sigma_K, 4),
+            "noise_K": round(self.noise_K, 4),
+            "correlation_s": round(self.correlation_samples * spacing_s, 1),
+            "samples": self.samples,
+            "independent_samples": round(self.samples / self.correlation_samples, 1),
+        }
+
+
+def channel_weights(setup: Setup, plan: Plan, residual: FloatArray) -> dict[str, ChannelWeight]:
+    """Each channel's scale (RMS of `residual`, at least its noise) and correlation samples."""
+    segments = plan_segments(plan)
+    floor = MIN_CORRELATION_S / setup.spacing_s
+    by_ch: dict[str, list[FloatArray]] = {}
+    i = 0
+    for ch, n in segments:
+        by_ch.setdefault(ch, []).append(residual[i : i + n])
+        i += n
+    out = {}
+    for ch, parts in by_ch.items():
+        sensor = setup.sensors.get(ch)
+        noise = sensor.noise_K if sensor is not None else NOISE_K
+        e = np.concatenate(parts) if parts else np.zeros(0)
+        rms = float(np.sqrt(np.mean(e * e))) if e.size else noise
+        corr, total = 0.0, 0
+        for part in parts:
+            if part.size < 3:
+                continue
+            c = min(max(2.0 * acf_sum(part - np.mean(part)) - 1.0, floor), float(part.size))
+            corr += c * part.size
+            total += part.size
+        out[ch] = ChannelWeight(
+            max(rms, noise), noise, max(corr / total if total else floor, 1.0), int(e.size)
+        )
+    return out
+
+
+def row_weights(plan: Plan, weights: Mapping[str, ChannelWeight]) -> FloatArray:
+    """The weight of every row of `plan_residuals`."""
+    segs = plan_segments(plan)
+    if not segs:
+        return np.zeros(0)
+    return np.concatenate([np.full(n, weights[ch].weight) for ch, n in segs])
+
+
 @dataclass(frozen=True)
 class Residuals:
-    """Residuals on a stage's grid as a function of the fitted vector (picklable: the
-    Jacobian's columns run in worker processes, `calibration.parallel`)."""
+    """Weighted residuals and prior rows on a stage's grid as a function of the fitted vector
+    (picklable: the Jacobian's columns run in worker processes, `calibration.parallel`)."""
 
     setup: Setup
     plan: Plan
@@ -252,22 +386,28 @@ class Residuals:
     fixed: Mapping[str, float]
     fixed_effects: tuple[Effect, ...]
     fitted_effects: tuple[tuple[type[Effect], int, int], ...]
-    prior_weight: float
+    prior: Prior
+    weights: FloatArray  # per data row
 
-    def __call__(self, x: FloatArray) -> FloatArray:
+    def data(self, x: FloatArray) -> FloatArray:
+        """Model minus measurement [K], unweighted."""
         n_core = self.n_core
         values = dict(self.fixed)
         values.update(zip(self.names[:n_core], x[:n_core].tolist(), strict=True))
         effects = list(self.fixed_effects)
         for et, i, k in self.fitted_effects:
             effects.append(et(tuple(float(v) for v in x[i : i + k])))
-        out = plan_residuals(self.setup, self.plan, Candidate(values, tuple(effects)))
-        prior = self.prior_weight * _prior(x[:n_core], self.names[:n_core])
-        return np.concatenate([out, prior])
+        return plan_residuals(self.setup, self.plan, Candidate(values, tuple(effects)))
+
+    def prior_rows(self, x: FloatArray) -> FloatArray:
+        return self.prior.rows(x[: self.n_core])
+
+    def __call__(self, x: FloatArray) -> FloatArray:
+        return np.concatenate([self.data(x) * self.weights, self.prior_rows(x)])
 
 
 def _call(fn: Residuals, x: FloatArray) -> FloatArray:
-    return fn(x)
+    return fn.data(x)
 
 
 def _residual_fn(
@@ -279,14 +419,13 @@ def _residual_fn(
     fixed_effects: Sequence[Effect],
     fitted_effects: Sequence[tuple[type[Effect], int, int]],
 ) -> tuple[Residuals, int]:
-    """Residuals on the stage's grid as a function of the fitted vector; also its size."""
+    """Residuals on the stage's grid as a function of the fitted vector; also its size.
+
+    The weights are one until `fit` has measured the channels (`channel_weights`).
+    """
     plan = make_plan(setup, recs, stage)
-    n_res = int(sum(int(m.sum()) for *_, masks, _ in plan for m in masks.values()))
+    n_res = sum(n for _, n in plan_segments(plan))
     n_core = len(names) - sum(k for _, _, k in fitted_effects)
-    # A weak prior keeps the vehicle file's values unless the data say otherwise (the thesis
-    # changes the most reliable data last): a factor of two away from the file costs as much
-    # as the measurement noise over the whole fit.
-    prior_weight = PRIOR_NOISE_K * math.sqrt(max(n_res, 1))
     fn = Residuals(
         setup.for_workers(),
         plan,
@@ -295,7 +434,8 @@ def _residual_fn(
         dict(fixed),
         tuple(fixed_effects),
         tuple(fitted_effects),
-        prior_weight,
+        Prior.of(setup.uncertainty, names[:n_core]),
+        np.ones(n_res),
     )
     return fn, n_res
 
@@ -352,21 +492,13 @@ def fit(
     # a few tenths of a kelvin of an offset. Steps much smaller than the model's own
     # discreteness (thermostat, fan switch, time step) would see no slope at all.
     steps = np.array([
-        0.3 if n == "thermostat_offset_K" else 0.02 if n == "mass_shift" else
+        0.3 if n == "thermostat_offset_K" else 0.02 if n == "mass_shift" or
+        (n in cp.BY_NAME and is_shift(n)) else
         (0.03 * sc if "." in n else 0.0) for n, sc in zip(names, scale, strict=True)
     ])  # fmt: skip
-    cache: dict[bytes, FloatArray] = {}
 
-    def fun(x: FloatArray) -> FloatArray:
-        key = x.tobytes()
-        if key not in cache:
-            cache.clear()
-            counter[0] += 1
-            cache[key] = fn(x)
-        return cache[key]
-
-    def jac(x: FloatArray) -> FloatArray:
-        f0 = fun(x)
+    def data_jac(x: FloatArray, f0: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Unweighted data columns by finite differences in the workers; and the steps."""
         hs, points = [], []
         for i in range(len(x)):
             h = steps[i] if steps[i] > 0 else 0.03 * max(abs(x[i]), 0.1)
@@ -378,27 +510,93 @@ def fit(
             points.append(xh)
         counter[0] += len(points)
         runs = run_many(_call, fn, points)
-        return np.column_stack([(r - f0) / h for r, h in zip(runs, hs, strict=True)])
+        cols = np.column_stack([(r - f0) / h for r, h in zip(runs, hs, strict=True)])
+        return cols, np.array(hs)
 
-    best = None
-    for x_init in trials:
-        sol = least_squares(
+    def prior_jac(x: FloatArray, hs: FloatArray) -> FloatArray:
+        p0 = fn.prior_rows(x)
+        cols = []
+        for i, h in enumerate(hs):
+            xh = x.copy()
+            xh[i] += h
+            cols.append((fn.prior_rows(xh) - p0) / h)
+        return np.column_stack(cols)
+
+    # The channels' weights from the start: what the data leave over once the linearised fit
+    # (bounded, the start's Jacobian) has taken what the parameters can explain.
+    x_start = trials[0]
+    raw0 = fn.data(x_start)
+    counter[0] += 1
+    jac0, hs0 = data_jac(x_start, raw0)
+    step = lsq_linear(jac0, -raw0, bounds=(lo_a - x_start, hi_a - x_start)).x
+    weights = channel_weights(setup, fn.plan, raw0 + jac0 @ step)
+    fn = dataclasses.replace(fn, weights=row_weights(fn.plan, weights))
+    w = fn.weights
+    cache: dict[bytes, FloatArray] = {
+        x_start.tobytes(): np.concatenate([raw0 * w, fn.prior_rows(x_start)])
+    }
+    jac_cache = {x_start.tobytes(): np.vstack([jac0 * w[:, None], prior_jac(x_start, hs0)])}
+
+    def fun(x: FloatArray) -> FloatArray:
+        key = x.tobytes()
+        if key not in cache:
+            cache.clear()
+            counter[0] += 1
+            cache[key] = fn(x)
+        return cache[key]
+
+    def jac(x: FloatArray) -> FloatArray:
+        key = x.tobytes()
+        if key in jac_cache:
+            return jac_cache.pop(key)
+        f0 = fun(x)[:n_res] / w
+        cols, hs = data_jac(x, f0)
+        return np.vstack([cols * w[:, None], prior_jac(x, hs)])
+
+    def solve(x_init: FloatArray, nfev: int) -> Any:
+        return least_squares(
             fun,
             x_init,
             jac=jac,
             bounds=(lo_a, hi_a),
             x_scale=np.array(scale),
-            max_nfev=max_nfev,
+            max_nfev=nfev,
             xtol=1e-4,
             ftol=1e-5,
         )
+
+    best = None
+    for x_init in trials:
+        sol = solve(x_init, max_nfev)
         if best is None or sol.cost < best.cost:
             best = sol
     assert best is not None
+    raw = np.asarray(best.fun)[:n_res] / w
+    final_w = channel_weights(setup, fn.plan, raw)
+    # Reweighted while a channel's weight at the solution differs from the one fitted with by
+    # more than REWEIGHT: where the start's linearisation misjudged what the data leave, the
+    # prior would otherwise pull too hard (data better than expected) or too little.
+    for _ in range(REWEIGHT_PASSES):
+        ratio = [final_w[ch].weight / weights[ch].weight for ch in weights]
+        if all(1.0 / REWEIGHT <= r <= REWEIGHT for r in ratio):
+            break
+        weights = final_w
+        fn = dataclasses.replace(fn, weights=row_weights(fn.plan, weights))
+        w = fn.weights
+        cache.clear()
+        jac_cache.clear()
+        best = solve(best.x, max_nfev)
+        raw = np.asarray(best.fun)[:n_res] / w
+        final_w = channel_weights(setup, fn.plan, raw)
     values = dict(start)
     values.update(zip(names, best.x.tolist(), strict=True))
-    rmse = float(np.sqrt(np.mean(best.fun[:n_res] ** 2)))
+    raw_jac = np.asarray(best.jac)[:n_res] / w[:, None]
+    rmse = float(np.sqrt(np.mean(raw**2)))
     unc, corr = _uncertainty(best.jac, best.fun, names)
+    # The posterior: the data weighted by what they left at the solution, and the prior.
+    wj = raw_jac * row_weights(fn.plan, final_w)[:, None]
+    pj = np.asarray(best.jac)[n_res:]
+    post, post_corr = _posterior(wj.T @ wj + pj.T @ pj, best.x, names, fn.n_core)
     if setup.progress:
         setup.progress(f"{stage}: rmse {rmse:.3f} K after {counter[0]} runs")
     return FitResult(
@@ -409,8 +607,11 @@ def fit(
         unc,
         corr,
         counter[0],
-        np.asarray(best.jac)[:n_res],
-        np.asarray(best.fun)[:n_res],
+        raw_jac,
+        raw,
+        post,
+        post_corr,
+        {ch: cw.as_dict(setup.spacing_s) for ch, cw in final_w.items()},
     )
 
 
@@ -428,6 +629,12 @@ def _uncertainty(
     s2 = float(fun @ fun) / (m - n)
     jtj = jac.T @ jac
     cov = np.linalg.pinv(jtj) * s2
+    return _std_corr(cov, names)
+
+
+def _std_corr(
+    cov: FloatArray, names: Sequence[str]
+) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
     sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(sig, sig)
@@ -439,8 +646,30 @@ def _uncertainty(
     return unc, cor
 
 
+def _posterior(
+    information: FloatArray, x: FloatArray, names: Sequence[str], n_core: int
+) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
+    """The posterior 1-sigma and correlation of the base parameters, in `[uncertainty]`'s
+    units: relative for a multiplier (of its fitted value), in its unit for a shift."""
+    cov = np.linalg.pinv(information)[:n_core, :n_core]
+    core = list(names[:n_core])
+    rel = np.array(
+        [
+            1.0 if is_shift(n) else 1.0 / max(abs(v), 1e-9)
+            for n, v in zip(core, x[:n_core].tolist(), strict=True)
+        ]
+    )
+    return _std_corr(cov * np.outer(rel, rel), core)
+
+
 def stage_names(stage: str) -> tuple[str, ...]:
     return tuple(p.name for p in cp.PARAMETERS if p.stage == stage)
+
+
+def joint_names(setup: Setup) -> list[str]:
+    """The base parameters of the stages the setup runs, in PARAMETERS order."""
+    stages = setup.stages()
+    return [p.name for p in cp.PARAMETERS if p.stage in stages]
 
 
 def calibrate_staged(
@@ -451,11 +680,13 @@ def calibrate_staged(
     starts: int = 3,
     max_nfev: int = 30,
 ) -> tuple[dict[str, float], list[FitResult]]:
-    """Warm-up, hot, thermostat, then all parameters jointly (with the effects' parameters)."""
+    """Warm-up, hot, thermostat (and the reference stage with reference channels), then all
+    parameters jointly (with the effects' parameters)."""
     values = dict(start or cp.defaults())
     stages = []
     eff = tuple(effects)
-    for stage, n_starts in (("warmup", starts), ("hot", 1), ("thermostat", 1)):
+    for stage in setup.stages():
+        n_starts = starts if stage == "warmup" else 1
         r = fit(setup, recs, stage, stage_names(stage), values, eff, False, n_starts, max_nfev)
         values = {k: v for k, v in r.values.items() if k in cp.BY_NAME}
         stages.append(r)
@@ -482,7 +713,7 @@ def joint_fit(
     max_nfev: int = 30,
 ) -> FitResult:
     """All base parameters and the effects' parameters together, restarted while it pays."""
-    names = [p.name for p in cp.PARAMETERS]
+    names = joint_names(setup)
     best = fit(setup, recs, "all", names, values, effects, True, 1, max_nfev)
     for _ in range(JOINT_PASSES - 1):
         r = fit(setup, recs, "all", names, *split_values(best.values, effects), True, 1, max_nfev)

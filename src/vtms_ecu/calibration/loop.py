@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -76,7 +76,8 @@ SEGMENT_S = 600.0
 # Far below what the data pin down, far above the 1e-4 at which the hot phase's trajectory
 # (thermostat hysteresis) decorrelates: each draw is an independent sample of that
 # path-dependence, and their mean does not rest on one point of a rough surface.
-JITTER = {"multiplier": 0.005, "mass_shift": 0.005, "thermostat_offset_K": 0.05, "effect": 0.01}
+JITTER = {"multiplier": 0.005, "mass_shift": 0.005, "thermostat_offset_K": 0.05, "effect": 0.01,
+          "split_speed_exponent": 0.005, "split_load_exponent": 0.005}  # fmt: skip
 
 
 @dataclass
@@ -102,17 +103,29 @@ def _val_rmse(setup: ft.Setup, cand: ft.Candidate, val: Sequence[Recording], ch:
 
 def draws(n: int = DRAWS, seed: int = 0) -> list[dict[str, float]]:
     """Standard-normal numbers per parameter name (base and every library effect's)."""
-    keys = [p.name for p in cp.PARAMETERS]
+    keys = [p.name for p in cp.PARAMETERS if p.stage != "reference"]
     keys += [f"{name}.{p.name}" for name, cls in EFFECTS.items() for p in cls.parameters]
     z = np.random.default_rng(seed).standard_normal((n, len(keys)))
-    return [dict(zip(keys, row.tolist(), strict=True)) for row in z]
+    # The reference stage's parameters from a stream of their own: the draws of the others
+    # stay what they were before that stage existed.
+    ref = [p.name for p in cp.PARAMETERS if p.stage == "reference"]
+    z_ref = np.random.default_rng([seed, 1]).standard_normal((n, len(ref)))
+    return [
+        {**dict(zip(keys, row.tolist(), strict=True)), **dict(zip(ref, r.tolist(), strict=True))}
+        for row, r in zip(z, z_ref, strict=True)
+    ]
 
 
-def jittered(cand: ft.Candidate, z: dict[str, float]) -> ft.Candidate:
-    """The candidate with every parameter moved by its `JITTER` step times z."""
+def jittered(
+    cand: ft.Candidate, z: dict[str, float], names: Collection[str] | None = None
+) -> ft.Candidate:
+    """The candidate with every parameter (of `names`, if given) moved by its `JITTER` step
+    times z."""
     values = {}
     for k, x in cand.values.items():
-        if k in JITTER:
+        if names is not None and k not in names:
+            values[k] = x
+        elif k in JITTER:
             values[k] = x + JITTER[k] * z.get(k, 0.0)
         else:
             values[k] = x * math.exp(JITTER["multiplier"] * z.get(k, 0.0))
@@ -174,7 +187,10 @@ def validation_score(
     """The verdict's validation figure: `segment_rmse` averaged over the jittered draws."""
     if not zs:
         return segment_rmse(setup, cand, val, ch)
-    runs = run_many(_segment_of, (setup.for_workers(), val, ch), [jittered(cand, z) for z in zs])
+    fitted = ft.joint_names(setup)
+    runs = run_many(
+        _segment_of, (setup.for_workers(), val, ch), [jittered(cand, z, fitted) for z in zs]
+    )
     return float(np.mean(runs))
 
 

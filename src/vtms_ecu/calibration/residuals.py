@@ -11,10 +11,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from vtms_ecu.calibration.fit import Prediction
+if TYPE_CHECKING:
+    from vtms_ecu.calibration.fit import Prediction
 from vtms_ecu.model.effects import EFFECTS
 from vtms_ecu.model.linalg import FloatArray
 from vtms_ecu.model.params import COOLANT, NODES, SOLIDS

@@ -70,6 +70,28 @@ def radiator_conductance_W_per_K(k: tuple[float, ...], m_coolant: float, m_air: 
     return eps * c_min * c_cool / max(denominator, 1e-3 * c_cool)
 
 
+def flame_face_split(
+    k: tuple[float, float, float, float, float],
+    split: tuple[tuple[int, float, bool], ...],
+    speed_rad_s: float,
+    bmep_Pa: float,
+) -> tuple[tuple[int, float], ...]:
+    """The wall heat's split at an operating point under the split law (params.SplitLaw).
+
+    k = (speed exponent, load exponent, reference speed [rad/s], pressure offset P0 [Pa],
+    reference BMEP + P0 [Pa]); `split` holds (node, share, scaled by the law). The flame
+    face's shares are multiplied by the law's factor and all renormalised to sum to one.
+    """
+    a, b, speed_ref, p0, load_ref = k
+    load = bmep_Pa + p0
+    factor = (speed_rad_s / speed_ref) ** a * (max(load, 0.1 * p0) / load_ref) ** b
+    scaled = [(node, share * factor if on else share) for node, share, on in split]
+    total = 0.0
+    for _, share in scaled:
+        total += share
+    return tuple((node, share / total) for node, share in scaled)
+
+
 def interp2(
     xs: tuple[float, ...],
     ys: tuple[float, ...],

@@ -36,6 +36,7 @@ import numpy as np
 
 from vtms_ecu.model.effects import EffectContext
 from vtms_ecu.model.laws import (
+    flame_face_split,
     friction_W,
     interp2,
     radiator_conductance_W_per_K,
@@ -52,6 +53,7 @@ from vtms_ecu.model.params import (
     N_NODES,
     OIL,
     RADIATOR,
+    SPLIT_LAW_PRESSURE_OFFSET_PA,
     ThermalParams,
     _vogel,
 )
@@ -247,7 +249,7 @@ class Model:
         # The last evaluations of two pure functions of the step, by their exact arguments:
         # the conductance weights of the last flows, the maps at the last operating point.
         self._last_weights: tuple[tuple[float, ...], list[float]] = ((), [])
-        self._last_map: tuple[tuple[float, float], float, float] = ((math.nan, math.nan), 0.0, 0.0)
+        self._last_map: tuple[tuple[float, float], float, float, tuple[tuple[int, float], ...]]
         vb, va, vc = _vogel(p.oil)
         fr = p.friction
         self._friction_k = (
@@ -279,6 +281,19 @@ class Model:
         )
         self._gas_split = tuple(hi.split)
         self._no_gas = [0.0] * len(self._gas_split)
+        self._last_map = ((math.nan, math.nan), 0.0, 0.0, self._gas_split)
+        # The split law (params.SplitLaw) when it moves the split at all; else the fixed split.
+        law = hi.split_law
+        self._split_law: (
+            tuple[tuple[float, float, float, float, float], tuple[tuple[int, float, bool], ...]]
+            | None
+        )
+        self._split_law = None
+        if law is not None and (law.speed_exponent != 0.0 or law.load_exponent != 0.0):
+            p0 = SPLIT_LAW_PRESSURE_OFFSET_PA
+            k = (law.speed_exponent, law.load_exponent, law.speed_ref_rad_s, p0,
+                 law.bmep_ref_Pa + p0)  # fmt: skip
+            self._split_law = (k, tuple((n, s, n in law.nodes) for n, s in hi.split))
         # The scalars the step needs, flattened once: attribute chains cost more than the
         # arithmetic on this path.
         th, pump, fan = p.thermostat, p.pump, p.fan
@@ -422,12 +437,15 @@ class Model:
         wall_W = 0.0
         if running and inputs.bmep_Pa > motoring:
             point = (speed, inputs.bmep_Pa)
-            last_point, fuel, wall = self._last_map
+            last_point, fuel, wall, split = self._last_map
             if point != last_point:
                 fuel, wall = interp2(speed_bp, bmep_bp, fuel_map, self._wall_map, *point)
-                self._last_map = (point, fuel, wall)
+                law = self._split_law
+                if law is not None:
+                    split = flame_face_split(law[0], law[1], *point)
+                self._last_map = (point, fuel, wall, split)
             g_gas = gas_coeff * wall
-            for node, share in self._gas_split:
+            for node, share in split:
                 q = g_gas * share * (t_gas - temps[node])
                 sw.append(q)
                 wall_W += q

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from bisect import bisect_left
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from itertools import pairwise
 from typing import Any
 
@@ -116,6 +116,30 @@ class HeatInputParams:
     wall_reference_K: float  # wall temperature at which the map's wall heat holds
     motoring_bmep_Pa: float  # at or below: fuel cut off, no combustion heat
     scale: float  # calibration multiplier on the wall heat
+    split_law: SplitLaw | None = None  # the split's scaling with speed and load; None: fixed
+
+
+#: The cycle-mean cylinder pressure at zero BMEP that the split law's load term adds to the
+#: BMEP [Pa]: compression and motored expansion load the walls even without work.
+SPLIT_LAW_PRESSURE_OFFSET_PA = 5.0e5
+
+
+@dataclass(frozen=True)
+class SplitLaw:
+    """How the flame face's share of the wall heat moves with speed and load.
+
+    The shares of the `nodes` (fire deck and valve bridges) are multiplied by
+    (speed / speed_ref) ** speed_exponent * ((bmep + P0) / (bmep_ref + P0)) ** load_exponent
+    and all shares renormalised, so the total wall heat stays the map's: a power law of the
+    Woschni kind (h ~ p^0.8 w^0.8) for the flame face relative to the liner, which sees the
+    gas late in the expansion. Exponents 0: the fixed split of the file.
+    """
+
+    nodes: tuple[int, ...]
+    speed_exponent: float
+    load_exponent: float
+    speed_ref_rad_s: float
+    bmep_ref_Pa: float
 
 
 @dataclass(frozen=True)
@@ -376,10 +400,38 @@ def _heat_input(h: Table) -> HeatInputParams:
         motoring_bmep_Pa=h.number("motoring_bmep_bar", -5, 1, unit="bar"),
         scale=h.number("scale", 0, 5, default=1.0),
     )
+    law_t = h.optional_table("split_law")
+    if law_t is not None:
+        out = replace(out, split_law=_split_law(law_t, split))
     h.finish(ignore=("assumed", "note"))
     if out.gas_temperature_K <= out.wall_reference_K + 100:
         raise ConfigError("heat_input.gas_temperature_degC: must be well above wall_reference_degC")
     return out
+
+
+def _split_law(t: Table, split: list[tuple[int, float]]) -> SplitLaw:
+    names = t.raw("nodes") if t.has("nodes") else ["fire_deck", "valve_bridge"]
+    if not isinstance(names, list) or not names or not all(n in NODE_INDEX for n in names):
+        raise ConfigError(f"{t.path('nodes')}: expected a list of node names of heat_input.split")
+    nodes = tuple(NODE_INDEX[n] for n in names)
+    in_split = {n for n, _ in split}
+    if not set(nodes) <= in_split or set(nodes) == in_split:
+        raise ConfigError(f"{t.path('nodes')}: must be some, not all, of heat_input.split's nodes")
+    speed_ref = 2000.0 * math.pi / 30.0
+    if t.has("speed_reference_rpm"):
+        speed_ref = t.number("speed_reference_rpm", 100.0, 10000.0, unit="rpm")
+    bmep_ref = 8.0e5
+    if t.has("load_reference_bar"):
+        bmep_ref = t.number("load_reference_bar", 1.0, 40.0, unit="bar")
+    law = SplitLaw(
+        nodes=nodes,
+        speed_exponent=t.number("speed_exponent", -2.0, 2.0, default=0.0),
+        load_exponent=t.number("load_exponent", -2.0, 2.0, default=0.0),
+        speed_ref_rad_s=speed_ref,
+        bmep_ref_Pa=bmep_ref,
+    )
+    t.finish(ignore=("assumed", "note"))
+    return law
 
 
 def _friction(f: Table) -> FrictionParams:

@@ -65,6 +65,12 @@ DEFAULT_PRIORS: Mapping[str, float] = {
     "air_path": 0.25,
     "ambient_loss": 0.50,
     "thermostat_offset_K": 2.0,
+    "split_head": 0.20,
+    "split_valve_bridge": 0.35,
+    "split_speed_exponent": 0.25,
+    "split_load_exponent": 0.25,
+    "htc_valve_bridge": 0.35,
+    "htc_head_floor": 0.50,
 }
 #: The sigma [K] above which a published virtual temperature is Degraded.
 DEFAULT_LIMITS_K: Mapping[str, float] = {

@@ -12,7 +12,12 @@ The generic form (the columns of the ``generic`` preset, units in the names):
 ``coolant_pump_duty_pct``  electric pump duty 0..100 (optional; absent: mechanical pump)
 ``fan_duty_pct``           radiator fan duty 0..100 (optional; absent: 0)
 ``coolant_engine_out_degC`` measured coolant temperature at the engine outlet (optional)
+``valve_bridge_degC``      test-bed thermocouple in the exhaust valve bridge (optional)
+``head_jacket_coolant_degC`` thermocouple in the head water jacket's coolant (optional)
 ========================== =========================================================
+
+The generic preset also keeps every other column whose name ends in ``_degC`` (measured
+temperatures that ``vtms-ecu calibrate --channel-map`` may compare with a model node).
 
 A preset is a function ``(path, vehicle, options) -> DataFrame`` in :data:`PRESETS`. Column names
 are matched after normalisation (case, spaces, units in brackets or parentheses, mis-decoded
@@ -48,6 +53,8 @@ OPTIONAL_COLUMNS = (
     "coolant_pump_duty_pct",
     "fan_duty_pct",
     "coolant_engine_out_degC",
+    "valve_bridge_degC",
+    "head_jacket_coolant_degC",
 )
 #: Below this engine speed the engine counts as stopped (starter speeds are ~200-300 rpm).
 RUNNING_MIN_RPM = 400.0
@@ -131,7 +138,7 @@ def _hold(df: pd.DataFrame) -> pd.DataFrame:
     return df.groupby(np.cumsum(gap), sort=False).ffill()
 
 
-def _finish(df: pd.DataFrame, path: Path) -> pd.DataFrame:
+def _finish(df: pd.DataFrame, path: Path, extra: tuple[str, ...] = ()) -> pd.DataFrame:
     """Forward-fill sparse rows, drop the rows before every column has a value, sort by time."""
     df = _hold(df)
     required = [c for c in GENERIC_COLUMNS if c in df.columns]
@@ -142,13 +149,21 @@ def _finish(df: pd.DataFrame, path: Path) -> pd.DataFrame:
     df["time_s"] = df["time_s"] - df["time_s"].iloc[0]
     if "engine_running" not in df.columns:
         df["engine_running"] = (df["engine_speed_rpm"] >= RUNNING_MIN_RPM).astype(float)
-    cols = [c for c in (*GENERIC_COLUMNS, *OPTIONAL_COLUMNS) if c in df.columns]
+    cols = [c for c in (*GENERIC_COLUMNS, *OPTIONAL_COLUMNS, *extra) if c in df.columns]
     return df.loc[:, cols].reset_index(drop=True)
 
 
 def _generic(path: Path, vehicle: Vehicle | None, options: Mapping[str, float]) -> pd.DataFrame:
-    wanted = {name: (name.lower(),) for name in (*GENERIC_COLUMNS, *OPTIONAL_COLUMNS)}
-    return _finish(_pick(_read_csv(path), path, wanted, OPTIONAL_COLUMNS), path)
+    raw = _read_csv(path)
+    known = (*GENERIC_COLUMNS, *OPTIONAL_COLUMNS)
+    lower = {k.lower() for k in known}
+    # Other measured temperatures, kept under their own names for `calibrate --channel-map`.
+    extra = tuple(
+        str(c) for c in raw.columns if str(c).endswith("_degC") and str(c).lower() not in lower
+    )
+    wanted = {name: (name.lower(),) for name in known}
+    wanted.update({name: (_norm(name),) for name in extra})
+    return _finish(_pick(raw, path, wanted, (*OPTIONAL_COLUMNS, *extra)), path, extra)
 
 
 def _bmep_bar(
