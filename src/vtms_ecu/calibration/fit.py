@@ -60,18 +60,22 @@ def is_shift(name: str) -> bool:
 
 @dataclass(frozen=True)
 class Prior:
-    """The Gaussian prior rows of the fitted parameters: whiten @ u(theta) / sigma.
+    """The Gaussian prior rows of the fitted parameters: whiten @ (u(theta) - u0) / sigma.
 
-    u is log(theta) for a multiplier and theta for a shift (theta0: 1 and 0, the file's
-    values); `whiten` is the inverse Cholesky factor of their prior correlation.
+    u is log(theta) for a multiplier and theta for a shift; u0 is 0 (the file's values)
+    unless the setup moves a centre (a logged fuel flow); `whiten` is the inverse Cholesky
+    factor of their prior correlation.
     """
 
     sigma: FloatArray
     shift: tuple[bool, ...]
     whiten: FloatArray
+    center: FloatArray
 
     @classmethod
-    def of(cls, uncertainty: Uncertainty, names: Sequence[str]) -> Prior:
+    def of(
+        cls, uncertainty: Uncertainty, names: Sequence[str], center: Mapping[str, float]
+    ) -> Prior:
         index = [uncertainty.names.index(n) for n in names]
         corr = np.asarray(uncertainty.correlation, dtype=np.float64)[np.ix_(index, index)]
         chol = np.linalg.cholesky(corr + 1e-12 * np.eye(len(names)))
@@ -79,6 +83,7 @@ class Prior:
             np.array([uncertainty.std(n) for n in names], dtype=np.float64),
             tuple(is_shift(n) for n in names),
             np.linalg.inv(chol),
+            np.array([center.get(n, 0.0) for n in names], dtype=np.float64),
         )
 
     def rows(self, x: FloatArray) -> FloatArray:
@@ -88,7 +93,7 @@ class Prior:
                 for v, sh in zip(x.tolist(), self.shift, strict=True)
             ]
         )
-        out: FloatArray = self.whiten @ (u / self.sigma)
+        out: FloatArray = self.whiten @ ((u - self.center) / self.sigma)
         return out
 
 
@@ -104,6 +109,7 @@ class Setup:
     progress: Callable[[str], None] | None = None
     sensors: Mapping[str, Sensor] = field(default_factory=dict)  # by channel; else CHANNELS
     uncertainty: Uncertainty = field(default_factory=Uncertainty.default)  # the priors
+    prior_center: Mapping[str, float] = field(default_factory=dict)  # u0 by name; else 0
 
     def node(self, channel: str) -> str | None:
         """The model node a measured channel sees (None: not a channel of the model)."""
@@ -276,14 +282,33 @@ def _grid_masks(
             if not sel_t.any():
                 continue
         masks = {}
-        for ch in setup.channels:
+        for ch in setup.channels if stage != "reference" else setup.reference_channels:
             m = rec.measured_K.get(ch)
             if m is None:
                 continue
+            if stage == "reference" and LEAD_OVER in rec.measured_K:
+                # The reference stage fits the metal's lead over the measured coolant: the
+                # coolant's own path (the thermostat's band, the fan) is the other stages'.
+                m = m - rec.measured_K[LEAD_OVER]
+                ch = lead_key(ch)
             val = np.interp(grid, t, np.nan_to_num(m, nan=np.nan))
             masks[ch] = sel_t & np.isfinite(val)
         out.append((use, grid, masks))
     return out
+
+
+LEAD_OVER = "coolant_engine_out_degC"  # what the reference stage's leads are taken over
+
+
+def lead_key(channel: str) -> str:
+    """The plan's key of a channel's lead over LEAD_OVER."""
+    return f"{channel} - {LEAD_OVER}"
+
+
+def plan_channels(key: str) -> tuple[str, str | None]:
+    """A plan key's channel and the channel its lead is over (None: absolute)."""
+    a, sep, b = key.partition(" - ")
+    return (a, b) if sep else (a, None)
 
 
 Plan = list[tuple[Recording, FloatArray, dict[str, np.ndarray], dict[str, FloatArray]]]
@@ -293,7 +318,11 @@ def make_plan(setup: Setup, recs: Sequence[Recording], stage: str) -> Plan:
     """What a stage compares: per recording the part to run, its grid, masks and data."""
     plan = []
     for use, grid, masks in _grid_masks(setup, recs, stage):
-        meas = {ch: np.interp(grid, use.trace.time_s, use.measured_K[ch]) for ch in masks}
+        meas = {}
+        for key in masks:
+            a, b = plan_channels(key)
+            m = use.measured_K[a] if b is None else use.measured_K[a] - use.measured_K[b]
+            meas[key] = np.interp(grid, use.trace.time_s, m)
         plan.append((use, grid, masks, meas))
     return plan
 
@@ -304,9 +333,11 @@ def plan_residuals(setup: Setup, plan: Plan, cand: Candidate) -> FloatArray:
     res = []
     for use, grid, masks, meas in plan:
         pred = predict(setup, cand, use, model)
-        for ch, mask in masks.items():
-            g = np.interp(grid, use.trace.time_s, pred.model_K[ch])
-            res.append((g - meas[ch])[mask])
+        for key, mask in masks.items():
+            a, b = plan_channels(key)
+            m = pred.model_K[a] if b is None else pred.model_K[a] - pred.model_K[b]
+            g = np.interp(grid, use.trace.time_s, m)
+            res.append((g - meas[key])[mask])
     return np.concatenate(res) if res else np.zeros(0)
 
 
@@ -349,8 +380,7 @@ def channel_weights(setup: Setup, plan: Plan, residual: FloatArray) -> dict[str,
         i += n
     out = {}
     for ch, parts in by_ch.items():
-        sensor = setup.sensors.get(ch)
-        noise = sensor.noise_K if sensor is not None else NOISE_K
+        noise = math.hypot(*(_noise(setup, c) for c in plan_channels(ch) if c is not None))
         e = np.concatenate(parts) if parts else np.zeros(0)
         rms = float(np.sqrt(np.mean(e * e))) if e.size else noise
         corr, total = 0.0, 0
@@ -364,6 +394,11 @@ def channel_weights(setup: Setup, plan: Plan, residual: FloatArray) -> dict[str,
             max(rms, noise), noise, max(corr / total if total else floor, 1.0), int(e.size)
         )
     return out
+
+
+def _noise(setup: Setup, channel: str) -> float:
+    sensor = setup.sensors.get(channel)
+    return sensor.noise_K if sensor is not None else NOISE_K
 
 
 def row_weights(plan: Plan, weights: Mapping[str, ChannelWeight]) -> FloatArray:
@@ -434,7 +469,7 @@ def _residual_fn(
         dict(fixed),
         tuple(fixed_effects),
         tuple(fitted_effects),
-        Prior.of(setup.uncertainty, names[:n_core]),
+        Prior.of(setup.uncertainty, names[:n_core], setup.prior_center),
         np.ones(n_res),
     )
     return fn, n_res

@@ -13,6 +13,11 @@ known ways, so that a calibration must find them. Compared with the model it has
 - optional effects, in forms that differ from the library's (other nodes, exponents,
   thresholds), so that the library's effect approximates rather than copies them.
 
+With `reference=True` a run also logs the test bed's head thermocouples (valve bridge, head
+jacket coolant: the plant's nodes through a thermocouple's lag, noise and quantum); the
+'benchmap' route is an operating-point map on a test bed. Its head shares the model's
+structure, so it proves the mechanics of a bench calibration, never its accuracy.
+
 Used by the tests and by `vtms-ecu bench calibration --matrix` (the per-effect matrix).
 """
 
@@ -30,6 +35,7 @@ from vtms_ecu.calibration.data import CHANNELS, Recording
 from vtms_ecu.cycles import load_cycle
 from vtms_ecu.model import effects as fx
 from vtms_ecu.model.driver import drive
+from vtms_ecu.model.effects import first_order_lag
 from vtms_ecu.model.linalg import FloatArray
 from vtms_ecu.model.network import Model, State
 from vtms_ecu.model.params import BLOCK_LINER, CRANKCASE, ENGINE_OUTLET, ThermalParams
@@ -48,6 +54,21 @@ TRUTH: dict[str, float] = {
     "air_path": 0.9,
     "ambient_loss": 1.3,
     "thermostat_offset_K": 2.0,
+}
+
+# ... and of the head, for the runs with reference channels.
+REFERENCE_TRUTH: dict[str, float] = {
+    "split_head": 1.1,
+    "split_valve_bridge": 1.3,
+    "split_speed_exponent": 0.15,
+    "split_load_exponent": 0.25,
+    "htc_valve_bridge": 0.8,
+    "htc_head_floor": 1.5,
+}
+# The thermocouples: (node, lag [s], noise [K]).
+THERMOCOUPLES = {
+    "valve_bridge_degC": ("valve_bridge", 1.0, 0.2),
+    "head_jacket_coolant_degC": ("head_jacket", 3.0, 0.1),
 }
 
 HOSE_CELLS = 3
@@ -118,6 +139,28 @@ def stop_start_route(repeats: int = 12) -> tuple[FloatArray, FloatArray]:
     return np.arange(len(v), dtype=np.float64), v
 
 
+# The operating-point map of a test bed: (speed [rpm], BMEP [bar]) held BENCH_HOLD_S each, in
+# a serpentine over speed, the engine stopped BENCH_OFF_S after each speed (the stagnant head).
+BENCH_SPEEDS_RPM = (1250.0, 2000.0, 2750.0, 3500.0)
+BENCH_BMEPS_BAR = (2.0, 6.0, 10.0, 14.0)
+BENCH_HOLD_S = 180
+BENCH_OFF_S = 240
+
+
+def bench_map() -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The map's schedule at 1 Hz: time [s], engine speed [rpm], BMEP [bar] (0 rpm: off)."""
+    rpm, bmep = [np.zeros(30)], [np.zeros(30)]
+    for i, n in enumerate(BENCH_SPEEDS_RPM):
+        loads = BENCH_BMEPS_BAR if i % 2 == 0 else BENCH_BMEPS_BAR[::-1]
+        for b in loads:
+            rpm.append(np.full(BENCH_HOLD_S, n))
+            bmep.append(np.full(BENCH_HOLD_S, b))
+        rpm.append(np.zeros(BENCH_OFF_S))
+        bmep.append(np.zeros(BENCH_OFF_S))
+    r, b = np.concatenate(rpm), np.concatenate(bmep)
+    return np.arange(len(r), dtype=np.float64), r, b
+
+
 def route(name: str) -> tuple[FloatArray, FloatArray]:
     """Speed traces: 'nedc', 'wltc', 'stopstart', 'cruise[S]' (S seconds at 100 km/h),
     'constant:KMH:S', or several joined with '+' [s, km/h]."""
@@ -141,9 +184,12 @@ class PlantRun:
     true_K: FloatArray  # the outlet coolant without sensor, noise or quantisation
 
 
-def plant_params(vehicle: Vehicle, effects: Sequence[fx.Effect]) -> ThermalParams:
+def plant_params(
+    vehicle: Vehicle, effects: Sequence[fx.Effect], reference: bool = False
+) -> ThermalParams:
     base = dataclasses.replace(vehicle.thermal, effects=())
-    truth = cp.apply(base, TRUTH, vehicle_solid_cp(vehicle))
+    values = {**TRUTH, **REFERENCE_TRUTH} if reference else TRUTH
+    truth = cp.apply(base, values, vehicle_solid_cp(vehicle))
     return fx.with_effects(truth, [e for e in effects if not e.filters_measurement])
 
 
@@ -160,13 +206,24 @@ def run_plant(
     effects: Sequence[fx.Effect] = (),
     seed: int = 0,
     name: str | None = None,
+    reference: bool = False,
 ) -> PlantRun:
-    """Drive a route with the plant and return the recording a 1 Hz logger would capture."""
-    t, v_kmh = route(route_name)
-    d = drive(t, v_kmh / 3.6, vehicle.driveline)
+    """Drive a route with the plant and return the recording a 1 Hz logger would capture.
+
+    `reference`: also the head thermocouples (THERMOCOUPLES), the plant's head at
+    REFERENCE_TRUTH.
+    """
     amb_K = ambient_degC + ZERO_DEGC_K
-    trace = Trace.from_drive(d, amb_K)
-    params = plant_params(vehicle, effects)
+    if route_name == "benchmap":
+        t, rpm, bmep = bench_map()
+        v_kmh = np.zeros(len(t))
+        running = rpm > 0.0
+        trace = Trace(t, rpm * np.pi / 30.0, bmep * 1e5, v_kmh, running, np.full(len(t), amb_K))
+    else:
+        t, v_kmh = route(route_name)
+        d = drive(t, v_kmh / 3.6, vehicle.driveline)
+        trace = Trace.from_drive(d, amb_K)
+    params = plant_params(vehicle, effects, reference)
     dt = 0.5
     res = simulate(Model(params), trace, dt, State.uniform(amb_K))
     outlet = res.temps_K[:, ENGINE_OUTLET]
@@ -204,19 +261,23 @@ def run_plant(
     measured = np.round((measured - ZERO_DEGC_K) / QUANTUM_K) * QUANTUM_K + ZERO_DEGC_K
     signals = {
         "time_s": t_rec,
-        "engine_speed_rpm": d.engine_speed_rad_s * 30.0 / np.pi,
-        "bmep_bar": d.bmep_Pa / 1e5,
+        "engine_speed_rpm": trace.engine_speed_rad_s * 30.0 / np.pi,
+        "bmep_bar": trace.bmep_Pa / 1e5,
         "vehicle_speed_kmh": v_kmh,
         "ambient_temp_degC": np.full(len(t), ambient_degC),
-        "engine_running": d.engine_running.astype(np.float64),
+        "engine_running": trace.engine_running.astype(np.float64),
         "coolant_engine_out_degC": measured - ZERO_DEGC_K,
     }
-    rec = Recording(
-        name or f"{route_name}@{ambient_degC:g}C",
-        trace,
-        {"coolant_engine_out_degC": measured},
-        signals,
-    )
+    channels = {"coolant_engine_out_degC": measured}
+    if reference:
+        for i, (ch, (node, tau, noise)) in enumerate(THERMOCOUPLES.items()):
+            seen = first_order_lag(res.time_s, res.node(node), tau)
+            tc = np.interp(t_rec, res.time_s, seen)
+            tc = tc + np.random.default_rng([seed, i + 1]).normal(0.0, noise, len(tc))
+            tc = np.round((tc - ZERO_DEGC_K) / QUANTUM_K) * QUANTUM_K + ZERO_DEGC_K
+            channels[ch] = tc
+            signals[ch] = tc - ZERO_DEGC_K
+    rec = Recording(name or f"{route_name}@{ambient_degC:g}C", trace, channels, signals)
     assert set(rec.measured_K) <= set(CHANNELS)
     return PlantRun(rec, true_K)
 

@@ -128,9 +128,7 @@ def build_report(
             "correlation": lr.baseline_stages[-1].correlation,
             "stages": [
                 {"stage": s, "fitted": list(r.fitted), "rmse_K": r.rmse_K, "runs": r.evaluations}
-                for s, r in zip(
-                    ("warmup", "hot", "thermostat", "all"), lr.baseline_stages, strict=False
-                )
+                for s, r in zip((*setup.stages(), "all"), lr.baseline_stages, strict=False)
             ],
             "metrics": base_m,
             "per_recording": per_recording(base_p),
@@ -240,6 +238,7 @@ def write_markdown(path: Path, rep: dict[str, Any]) -> None:
                      f"{_num(t.get('ablated_calibration_rmse_K'))} | "
                      f"{_num(t.get('calibration_score'), '+.1f')} | {t.get('evidence') or ''} | "
                      f"{'yes' if t['accepted'] else ''} |")  # fmt: skip
+    lines += _anchor_lines(rep)
     lines += _consistency_lines(rep.get("recording_consistency"))
     lines += ["", "## Effects added", ""]
     if not rep["effects_added"]:
@@ -253,6 +252,67 @@ def write_markdown(path: Path, rep: dict[str, Any]) -> None:
                  else "")
               + ".", ""]  # fmt: skip
     path.write_text("\n".join(lines), encoding="utf-8")
+
+
+def _anchor_lines(rep: dict[str, Any]) -> list[str]:
+    """The channels' sensors and weights, excluded samples, priors and suspect parameters."""
+    lines = ["", "## Channels", "",
+             "Each channel's sensor (noise, lag) and how its rows counted in the last joint fit: "
+             "the residual it left (sigma) and its independent samples.", "",
+             "| channel | node | noise [K] | lag [s] | sigma [K] | independent samples | source |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for ch, s in rep.get("sensors", {}).items():
+        lines.append(f"| {ch} | {s['node']} | {_num(s['noise_K'])} | {s['tau_s']:g} | "
+                     f"{_num(s.get('sigma_K'))} | {_num(s.get('independent_samples'), '.1f')} | "
+                     f"{s['source']} |")  # fmt: skip
+    ex = rep.get("reference_exclusions", [])
+    lines += ["", "## Reference samples excluded from the fit", ""]
+    if not ex:
+        lines.append("None: every reference sample passed the checks (gap, implausible, jump, "
+                     "stuck, lag).")  # fmt: skip
+    else:
+        lines += ["| recording | channel | reason | from [s] | to [s] | samples | detail |",
+                  "|---|---|---|---|---|---|---|"]  # fmt: skip
+        for e in ex:
+            lines.append(f"| {e['recording']} | {e['channel']} | {e['reason']} | {e['t0_s']:.0f} "
+                         f"| {e['t1_s']:.0f} | {e['samples']} | {e['detail']} |")  # fmt: skip
+    lines += ["", "## Priors and posterior", "",
+              "Each fitted parameter's prior (the vehicle file's `[uncertainty]`, relative for "
+              "multipliers), its posterior and how far the final value lies from the prior "
+              "(z, in prior sigmas).", "",
+              "| parameter | final | prior sigma | posterior sigma | z | prior source |",
+              "|---|---|---|---|---|---|"]  # fmt: skip
+    for n, pr in rep.get("priors", {}).items():
+        v = rep["final"]["parameters"].get(n)
+        lines.append(f"| {n} | {_num(v, '.4g')} | {pr['prior_sigma']:.3g} | "
+                     f"{_num(pr['posterior_sigma'], '.3g')} | {pr['z']:+.2f} | "
+                     f"{pr['prior_source']} |")  # fmt: skip
+    if rep.get("fuel_anchor") is not None:
+        lines.append(f"\nThe logged fuel flow gives {rep['fuel_anchor']:.3f} of the maps' fuel "
+                     "energy: the heat input's prior is centred there.")  # fmt: skip
+    lines += ["", "## Suspect parameters", ""]
+    found = rep.get("findings", [])
+    if not found:
+        lines.append(f"None: every fitted parameter lies within {3:g} prior sigmas and inside "
+                     "its bounds.")  # fmt: skip
+    for f in found:
+        where = "at its bound" if f["at_bound"] else ""
+        if f["z"] is not None:
+            where = f"{f['z']:+.1f} prior sigmas" + (", at its bound" if f["at_bound"] else "")
+        lines.append(f"- **{f['parameter']} = {f['value']:.4g}** ({where}): {f['meaning']}. "
+                     "Not a calibrated value: the file keeps its prior width.")  # fmt: skip
+    bal = rep.get("energy_balance", [])
+    if bal:
+        lines += ["", "## Energy balance (calibration, final model)", "",
+                  "| recording | fuel, maps [MJ] | fuel, logged [MJ] | brake [MJ] "
+                  "| wall heat [MJ] | brake efficiency | wall-heat share |",
+                  "|---|---|---|---|---|---|---|"]  # fmt: skip
+        for b in bal:
+            lines.append(f"| {b['recording']} | {b['fuel_maps_MJ']:.2f} | "
+                         f"{_num(b['fuel_logged_MJ'], '.2f')} | {b['brake_MJ']:.2f} | "
+                         f"{b['wall_heat_MJ']:.2f} | {_num(b['brake_efficiency'])} | "
+                         f"{_num(b['wall_heat_share'])} |")  # fmt: skip
+    return lines
 
 
 def _has_scales(c: dict[str, Any] | None) -> bool:

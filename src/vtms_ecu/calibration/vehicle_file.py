@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from vtms_ecu.calibration import parameters as cp
+from vtms_ecu.model import adjust
 from vtms_ecu.model.effects import Effect, effect_table
 from vtms_ecu.model.params import NODES, SOLIDS
 
@@ -35,8 +36,13 @@ def solid_cp(data: Mapping[str, Any]) -> tuple[float, ...]:
 
 
 def calibrated_mapping(
-    data: Mapping[str, Any], values: Mapping[str, float], effects: Sequence[Effect]
+    data: Mapping[str, Any],
+    values: Mapping[str, float],
+    effects: Sequence[Effect],
+    uncertainty: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
+    """The vehicle file's mapping with the fit folded in; `uncertainty` replaces its
+    `[uncertainty]` section (the posterior, `anchoring.posterior_uncertainty`)."""
     v = {**cp.defaults(), **{k: x for k, x in values.items() if k in cp.BY_NAME}}
     out = copy.deepcopy(dict(data))
     hi = out["heat_input"]
@@ -67,8 +73,37 @@ def calibrated_mapping(
     for k in list(amb):
         if k in NODES:
             amb[k] = float(amb[k]) * v["ambient_loss"]
+    _fold_reference(out, v)
     out["effects"] = [effect_table(e) for e in effects]
+    if uncertainty is not None:
+        out["uncertainty"] = dict(uncertainty)
     return out
+
+
+def _fold_reference(out: dict[str, Any], v: Mapping[str, float]) -> None:
+    """The reference stage's parameters folded into the split, its law and the head's links
+    (as `adjust.apply` does to the model's parameters)."""
+    split = out["heat_input"]["split"]
+    shares = {k: float(x) for k, x in split.items() if k in NODES}
+    split.update(adjust.scaled_split(shares, v["split_head"], v["split_valve_bridge"]))
+    da, db = v["split_speed_exponent"], v["split_load_exponent"]
+    if da or db:
+        law = out["heat_input"].setdefault(
+            "split_law", {"nodes": list(adjust.FLAME_FACE), "speed_reference_rpm": 2000.0,
+                          "load_reference_bar": 8.0}
+        )  # fmt: skip
+        law["speed_exponent"] = float(law.get("speed_exponent", 0.0)) + da
+        law["load_exponent"] = float(law.get("load_exponent", 0.0)) + db
+    head = {NODES[i] for i in adjust.HEAD_METAL}
+    bridge, floor = v["htc_valve_bridge"], v["htc_head_floor"]
+    for link in out["convection"]:
+        if link["fluid"] == "head_jacket" and link["solid"] in head:
+            m = bridge if link["solid"] == "valve_bridge" else 1.0
+            link["floor_W_per_K"] = float(link["floor_W_per_K"]) * m * floor
+            link["ref_W_per_K"] = float(link["ref_W_per_K"]) * m
+    for c in out["conduction"]:
+        if "valve_bridge" in (c["a"], c["b"]):
+            c["conductance_W_per_K"] = float(c["conductance_W_per_K"]) * bridge
 
 
 def write_vehicle(
@@ -77,8 +112,9 @@ def write_vehicle(
     values: Mapping[str, float],
     effects: Sequence[Effect],
     header: str,
+    uncertainty: Mapping[str, Any] | None = None,
 ) -> None:
-    mapping = calibrated_mapping(data, values, effects)
+    mapping = calibrated_mapping(data, values, effects, uncertainty)
     lines = [f"# {line}" for line in header.splitlines()]
     path.write_text("\n".join(lines) + "\n\n" + dumps(mapping), encoding="utf-8")
 

@@ -23,6 +23,28 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         default=None,
         help="measured channels to fit (default: every one the data have)",
     )
+    p.add_argument(
+        "--channel-map",
+        nargs="+",
+        default=[],
+        metavar="COLUMN=NODE",
+        help="compare a further measured column (degC) with a model node, e.g."
+        " liner_tc_degC=block_liner",
+    )
+    p.add_argument(
+        "--sensor-lag",
+        nargs="+",
+        default=[],
+        metavar="CHANNEL=S",
+        help="first-order lag of a channel's sensor [s] (default: by the channel's kind)",
+    )
+    p.add_argument(
+        "--sensor-noise",
+        nargs="+",
+        default=[],
+        metavar="CHANNEL=K",
+        help="1-sigma noise of a channel [K] (default: estimated from the data)",
+    )
     p.add_argument("--preset", default=None, help="import preset of the recordings (default: auto)")
     p.add_argument("--dt", type=float, default=2.0, help="model step of the fits [s]")
     p.add_argument(
@@ -45,18 +67,25 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
 
 
 def run(args: argparse.Namespace) -> int:
+    from vtms_ecu.calibration.channels import parse_channel_map, parse_channel_values
     from vtms_ecu.calibration.data import CHANNELS
     from vtms_ecu.calibration.pipeline import calibrate_files
     from vtms_ecu.model.effects import EFFECTS
 
     if not 0.1 <= args.dt <= 10.0:
         raise ConfigError(f"--dt: {args.dt} outside [0.1, 10] s")
+    channel_map = parse_channel_map(args.channel_map)
+    known = {**CHANNELS, **channel_map}
     if args.channels:
-        bad = [c for c in args.channels if c not in CHANNELS]
+        bad = [c for c in args.channels if c not in known]
         if bad:
-            raise ConfigError(
-                f"--channels: unknown {', '.join(bad)} (known: {', '.join(CHANNELS)})"
-            )
+            raise ConfigError(f"--channels: unknown {', '.join(bad)} (known: {', '.join(known)})")
+    lags = parse_channel_values(args.sensor_lag, "--sensor-lag", 0.0, 600.0)
+    noises = parse_channel_values(args.sensor_noise, "--sensor-noise", 0.001, 50.0)
+    for option, given in (("--sensor-lag", lags), ("--sensor-noise", noises)):
+        bad = [c for c in given if c not in known]
+        if bad:
+            raise ConfigError(f"{option}: unknown channel {', '.join(bad)}")
     if args.effects:
         bad = [e for e in args.effects if e not in EFFECTS]
         if bad:
@@ -95,6 +124,9 @@ def run(args: argparse.Namespace) -> int:
             rounds=args.rounds,
             quick=args.quick,
             progress=progress,
+            channel_map=channel_map,
+            sensor_lag_s=lags,
+            sensor_noise_K=noises,
         )
     finally:
         for bar in bars:
@@ -111,6 +143,11 @@ def run(args: argparse.Namespace) -> int:
                 f"{role:11s} {ch:26s} rmse {b['rmse_K']:.2f} -> {m['rmse_K']:.2f} K,"
                 f" max {b['max_abs_K']:.2f} -> {m['max_abs_K']:.2f} K"
             )
+    for e in rep.get("reference_exclusions", []):
+        print(f"excluded {e['recording']} {e['channel']} {e['t0_s']:.0f}-{e['t1_s']:.0f} s"
+              f" ({e['samples']} samples): {e['reason']}, {e['detail']}")  # fmt: skip
+    for f in rep.get("findings", []):
+        print(f"suspect {f['parameter']} = {f['value']:.4g}: {f['meaning']}")
     added = ", ".join(e["name"] for e in rep["effects_added"]) or "none"
     print(f"effects added: {added}")
     agree = rep.get("recording_consistency") or {}
