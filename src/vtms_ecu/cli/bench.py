@@ -24,6 +24,7 @@ BENCHMARKS: dict[str, str] = {
     "calibration": "vtms_ecu.calibration.bench:run",
     "fleet": "vtms_ecu.fleet.bench:run",
     "install": "vtms_ecu.install_bench:run",
+    "plant": "vtms_ecu.sim.bench:run",
 }
 
 # Environment variables that change what a suite measures: a results file names those set.
