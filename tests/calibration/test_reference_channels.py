@@ -195,30 +195,42 @@ def _thermocouple_recording(vehicle, seed=0):
     return run.recording
 
 
+def _steady_index(rec, after: int) -> int:
+    """A sample after `after` with speed and load steady for 20 s around it."""
+    rpm = rec.trace.engine_speed_rad_s * 30 / np.pi
+    bar = rec.trace.bmep_Pa / 1e5
+    for i in range(after, len(rpm) - 60):
+        w = slice(i - 10, i + 50)
+        if np.ptp(rpm[w]) < 50 and np.ptp(bar[w]) < 0.3 and rec.trace.engine_running[w].all():
+            return i + 5
+    raise AssertionError("no steady stretch")
+
+
 def test_broken_thermocouples_are_excluded_and_said_why(vehicle):
     rec = _thermocouple_recording(vehicle)
     sensors = {VB: Sensor(VB, "valve_bridge", 0.2, 1.0, "stated"),
                HJ: Sensor(HJ, "head_jacket", 0.1, 3.0, "stated")}  # fmt: skip
-    model = {rec.name: {VB: rec.measured_K[VB].copy(), HJ: rec.measured_K[HJ].copy()}}
-    clean, none = screen_reference([rec], sensors, model)
-    assert none == []  # a sound thermocouple passes every check
+    clean, none = screen_reference([rec], sensors)
+    assert none == []  # sound thermocouples pass every check
     vb = rec.measured_K[VB].copy()
     vb[100:130] = np.nan  # a gap
     vb[300:420] = vb[299]  # open circuit: the logger holds the last reading for 120 s
-    vb[600:640] += 150.0  # a broken junction: jumps up and back
+    j = _steady_index(rec, 500)
+    vb[j : j + 30] += 40.0  # a moved junction: a step up and back at a steady point
     vb[800] = 1372.0 + 273.15  # the open-circuit rail of a type K input
     hj = first_order_lag(rec.trace.time_s, rec.measured_K[HJ], 90.0)  # come loose: 90 s lag
     broken = Recording(rec.name, rec.trace, {**rec.measured_K, VB: vb, HJ: hj}, rec.signals)
-    out, found = screen_reference([broken], sensors, model)
+    out, found = screen_reference([broken], sensors)
     by = {(e.channel, e.reason): e for e in found}
-    assert set(by) == {(VB, "gap"), (VB, "stuck"), (VB, "jump"), (VB, "implausible"), (HJ, "lag")}
+    assert set(by) == {(VB, "gap"), (VB, "stuck"), (VB, "jump"), (VB, "out_of_range"), (HJ, "lag")}
     assert (by[VB, "gap"].t0_s, by[VB, "gap"].samples) == (100.0, 30)
     assert by[VB, "stuck"].t0_s == 299.0 and by[VB, "stuck"].samples == 121
-    assert (by[VB, "jump"].t0_s, by[VB, "jump"].samples) == (600.0, 40)
-    assert (by[VB, "implausible"].t0_s, by[VB, "implausible"].samples) == (800.0, 1)
+    assert (by[VB, "jump"].t0_s, by[VB, "jump"].samples) == (float(j), 30)
+    assert (by[VB, "out_of_range"].t0_s, by[VB, "out_of_range"].samples) == (800.0, 1)
     assert "late" in by[HJ, "lag"].detail
     m = out[0].measured_K
-    assert np.isnan(m[VB][[100, 350, 620, 800]]).all() and np.isfinite(m[VB][[50, 500, 700]]).all()
+    assert np.isnan(m[VB][[100, 350, j + 10, 800]]).all()
+    assert np.isfinite(m[VB][[50, 500, j + 40]]).all()
     assert np.isnan(m[HJ]).all()  # the whole lagging channel is out
     assert np.array_equal(m[CH], rec.measured_K[CH])  # the production sensor is not checked
 
@@ -229,7 +241,7 @@ def test_calibrate_fits_thermocouples_end_to_end(tmp_path, vehicle, capsys):
     rec = _thermocouple_recording(vehicle, 1)
     df = pd.DataFrame(rec.signals)
     df["liner_tc_degC"] = df[HJ] + 0.5  # a further thermocouple, mapped to a node by hand
-    df.loc[900:1020, VB] = df.loc[899, VB]  # open circuit: held for 121 s
+    df.loc[900:1020, VB] = df.loc[899, VB]  # open circuit: held for 121 s (NEDC: driving)
     cal = tmp_path / "bench.csv"
     df.to_csv(cal, index=False)
     got = read_recording(cal, channel_map={"liner_tc_degC": "head_jacket"})

@@ -4,9 +4,10 @@ A production coolant or oil sensor and a thermocouple in the valve bridge are di
 instruments: each channel has its own white noise (estimated from the data unless stated) and
 its own first-order lag (stated; the model is compared through a sensor of that time
 constant). Reference channels (every channel but the production sensors: head thermocouples
-on a test bed, `--channel-map`) are checked before they are fitted; a stretch that is missing,
-stuck (an open thermocouple reads a constant), jumps (a broken junction) or lags far behind
-the model is excluded from the fit and listed in the report, never fitted silently.
+on a test bed, `--channel-map`) are checked before they are fitted, by the rules `vtms-ecu
+accuracy` scores with; a stretch that is missing, out of range, stuck (an open thermocouple
+held at a constant), jumps (a moved junction) or a channel that lags far behind the coolant
+sensor is excluded from the fit and listed in the report, never fitted silently.
 """
 
 from __future__ import annotations
@@ -165,21 +166,8 @@ def sensor_response(time_s: FloatArray, temp_K: FloatArray, tau_s: float) -> Flo
 
 
 # --- checks of the reference channels ---------------------------------------------------------
-
-#: A reading held to the bit for this long [s] with the model's node moving is an open circuit
-#: or a logger holding its last value; a live thermocouple's noise never repeats that long.
-STUCK_S = 60.0
-STUCK_MODEL_MOVE_K = 2.0
-#: A step between two samples faster than this [K/s] (plus 6 noise sigmas) is a broken junction:
-#: the valve bridge follows a load step at some 5 K/s, coolant far slower.
-MAX_RATE_K_S = {"metal": 25.0, "fluid": 5.0}
-#: A reading outside this range [degC] is no temperature of an engine's metal or fluids.
-PLAUSIBLE_DEGC = (-45.0, 450.0)
-#: A channel whose changes follow the model's node only this late [s] (beyond its stated lag,
-#: and this factor of it) lags beyond its sensor: a thermocouple come loose from the metal.
-MAX_EXTRA_LAG_S = 20.0
-LAG_FACTOR = 4.0
-LAGS_S = (0.0, 2.0, 5.0, 10.0, 20.0, 40.0, 80.0, 160.0)
+# The rules are those `vtms-ecu accuracy` applies before it scores (accuracy/checks.py): one
+# set of rules for what is not a measurement, whether it is to be scored or fitted.
 
 
 @dataclass(frozen=True)
@@ -188,7 +176,7 @@ class Exclusion:
 
     recording: str
     channel: str
-    reason: str  # gap | stuck | jump | implausible | lag
+    reason: str  # gap | out_of_range | stuck | jump | lag (accuracy.checks)
     t0_s: float  # from the recording's start
     t1_s: float
     samples: int
@@ -200,152 +188,50 @@ class Exclusion:
                 "samples": self.samples, "detail": self.detail}  # fmt: skip
 
 
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
-    """[start, end) index pairs of the True runs of a boolean array."""
-    m = np.concatenate([[False], mask, [False]]).astype(np.int8)
-    d = np.diff(m)
-    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(), strict=True))
+def check_channel(rec: Recording, channel: str) -> tuple[np.ndarray, list[Exclusion]]:
+    """The samples of one reference channel to exclude (a mask) and each flag's reason."""
+    from vtms_ecu.accuracy.checks import MAX_LAG_S, Context, check_reference, lag_s
 
-
-def check_channel(
-    rec: Recording, sensor: Sensor, model_K: FloatArray | None
-) -> tuple[np.ndarray, list[Exclusion]]:
-    """The samples of one reference channel to exclude (a mask) and each stretch's reason.
-
-    `model_K` is the model's node at the recording's times (the file's parameters), used to tell
-    a held reading from a steady one and to measure a lag; None skips those two checks.
-    """
     t = rec.trace.time_s - rec.trace.time_s[0]
-    y = rec.measured_K[sensor.channel]
-    bad = np.zeros(y.shape, dtype=bool)
-    found: list[Exclusion] = []
-
-    def note(reason: str, mask: np.ndarray, detail: str) -> None:
-        new = mask & ~bad
-        for a, b in _runs(new):
-            found.append(Exclusion(rec.name, sensor.channel, reason, float(t[a]), float(t[b - 1]),
-                                   b - a, detail))  # fmt: skip
-        bad[new] = True
-
-    note("gap", ~np.isfinite(y), "no reading")
-    lo, hi = (v + 273.15 for v in PLAUSIBLE_DEGC)
-    with np.errstate(invalid="ignore"):
-        note(
-            "implausible",
-            (y < lo) | (y > hi),
-            f"outside {PLAUSIBLE_DEGC[0]:g}..{PLAUSIBLE_DEGC[1]:g} degC",
-        )
-    # Jumps: a step beyond the channel's fastest physics, up to where the reading returns.
-    kind = "metal" if sensor.node in SOLIDS else "fluid"
-    note(
-        "jump",
-        _jumps(t, y, bad, MAX_RATE_K_S[kind], sensor.noise_K),
-        f"step faster than {MAX_RATE_K_S[kind]:g} K/s",
+    coolant = rec.measured_K.get("coolant_engine_out_degC")
+    coolant_degC = None if coolant is None else coolant - 273.15
+    ctx = Context(
+        t,
+        rec.trace.engine_speed_rad_s * 30.0 / math.pi,
+        rec.trace.bmep_Pa / 1e5,
+        rec.trace.engine_running.astype(np.float64),
+        coolant_degC,
     )
-    # Stuck: bit-identical readings for STUCK_S while the model's node moves.
-    same = np.zeros(y.shape, dtype=bool)
-    same[1:] = np.diff(y) == 0.0
-    for a, b in _runs(same):
-        a -= 1  # the first reading of the run is part of it
-        if t[b - 1] - t[a] < STUCK_S:
-            continue
-        moved = math.inf if model_K is None else float(np.ptp(model_K[a:b]))
-        if moved >= STUCK_MODEL_MOVE_K:
-            run = np.zeros(y.shape, dtype=bool)
-            run[a:b] = True
-            held = f"reads {y[a] - 273.15:.2f} degC unchanged for {t[b - 1] - t[a]:.0f} s"
-            if model_K is not None:
-                held += f" while the model's {sensor.node} moves {moved:.1f} K"
-            note("stuck", run, held)
-    if model_K is not None:
-        lag = estimate_lag_s(t, np.where(bad, np.nan, y), model_K, sensor.tau_s)
-        if lag is not None and lag > max(LAG_FACTOR * sensor.tau_s, sensor.tau_s + MAX_EXTRA_LAG_S):
-            note(
-                "lag",
-                ~bad,
-                f"follows the model's {sensor.node} about {lag:.0f} s late"
-                f" (stated lag {sensor.tau_s:g} s)",
-            )
+    y = rec.measured_K[channel] - 273.15
+    usable, flags = check_reference(channel, y, ctx)
+    found = [
+        Exclusion(rec.name, channel, f.reason, f.first_s, f.last_s, f.samples, f.detail)
+        for f in flags
+    ]
+    bad = ~usable
+    # A thermocouple that follows the production coolant sensor far later than its own lag
+    # has come loose from what it measures: the whole channel is out.
+    lag = None if coolant_degC is None else lag_s(t, np.where(bad, np.nan, y), coolant_degC)
+    if lag is not None and lag > MAX_LAG_S:
+        late = f"follows the coolant sensor {lag:.0f} s late"
+        found.append(
+            Exclusion(rec.name, channel, "lag", float(t[0]), float(t[-1]), int((~bad).sum()), late)
+        )
+        bad[:] = True
     return bad, found
 
 
-def _jumps(
-    t: FloatArray, y: FloatArray, bad: np.ndarray, rate_K_s: float, noise_K: float
-) -> np.ndarray:
-    """The stretches after a step faster than the physics allows, until the reading steps back.
-
-    A step between two good samples beyond rate x dt (plus 6 noise sigmas and half a kelvin)
-    starts a bad stretch; it ends where a later step brings the reading back to within half
-    the first step of where it was, else at the end of the recording.
-    """
-    mask = np.zeros(y.shape, dtype=bool)
-    ok = np.flatnonzero(~bad)
-    if ok.size < 3:
-        return mask
-    dy = np.diff(y[ok])
-    limit = rate_K_s * np.maximum(np.diff(t[ok]), 1e-3) + 6.0 * noise_K + 0.5
-    steps = np.flatnonzero(np.abs(dy) > limit)
-    i = 0
-    while i < steps.size:
-        j = steps[i]
-        before, size = y[ok[j]], abs(dy[j])
-        end = ok.size
-        for k in steps[i + 1 :]:
-            if abs(y[ok[k + 1]] - before) <= 0.5 * size:
-                end = k + 1
-                break
-        mask[ok[j + 1] : (ok[end] if end < ok.size else y.size)] = True
-        i = int(np.searchsorted(steps, end))
-    return mask
-
-
-def estimate_lag_s(t: FloatArray, y: FloatArray, model_K: FloatArray, tau_s: float) -> float | None:
-    """The first-order lag that best aligns the changes of a reading with the model's node.
-
-    Compares rates (the amplitude of an uncalibrated model does not matter, only when things
-    change): the lag of LAGS_S, added to the stated one, whose lagged model rate correlates best
-    with the measured rate. None where the reading hardly moves (a steady point).
-    """
-    ok = np.isfinite(y)
-    if ok.sum() < 30:
-        return None
-    tt, yy = t[ok], y[ok]
-    grid = np.arange(tt[0], tt[-1], 5.0)
-    if grid.size < 20:
-        return None
-    meas = np.gradient(np.interp(grid, tt, yy), grid)
-    if float(np.std(meas)) < 0.02:
-        return None
-    best, best_c = None, -math.inf
-    for extra in LAGS_S:
-        lagged = sensor_response(t, model_K, tau_s + extra)
-        rate = np.gradient(np.interp(grid, t, lagged), grid)
-        if float(np.std(rate)) <= 0.0:
-            continue
-        c = float(np.corrcoef(rate, meas)[0, 1])
-        if c > best_c:
-            best, best_c = tau_s + extra, c
-    return best
-
-
 def screen_reference(
-    recs: Sequence[Recording],
-    sensors: Mapping[str, Sensor],
-    model: Mapping[str, Mapping[str, FloatArray]] | None = None,
+    recs: Sequence[Recording], sensors: Mapping[str, Sensor]
 ) -> tuple[list[Recording], list[Exclusion]]:
-    """The recordings with every excluded sample of a reference channel set to NaN, and why.
-
-    `model` maps recording name -> channel -> the model's node at its times (for the stuck and
-    lag checks).
-    """
+    """The recordings with every excluded sample of a reference channel set to NaN, and why."""
     out, found = [], []
     for rec in recs:
         measured = dict(rec.measured_K)
         for ch, sensor in sensors.items():
             if not sensor.reference or ch not in measured:
                 continue
-            m = (model or {}).get(rec.name, {}).get(ch)
-            bad, why = check_channel(rec, sensor, m)
+            bad, why = check_channel(rec, ch)
             found += why
             if bad.any():
                 measured[ch] = np.where(bad, np.nan, measured[ch])

@@ -8,8 +8,6 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from vtms_ecu.calibration import anchoring
 from vtms_ecu.calibration import fit as ft
 from vtms_ecu.calibration import parameters as cp
@@ -84,9 +82,9 @@ def calibrate_recordings(
         sensors=sensors,
         uncertainty=vehicle.uncertainty,
     )
-    # Reference channels are checked against the file's model before anything is fitted.
+    # Reference channels are checked before anything is fitted.
     start = ft.Candidate(cp.defaults())
-    cal, val, excluded = _screen(setup, start, cal, val)
+    cal, val, excluded = _screen(setup, cal, val)
     balance = anchoring.energy_balance(
         ft.predict_all(setup, start, cal),
         vehicle.engine.displacement_m3,
@@ -165,21 +163,11 @@ def calibrate_recordings(
 
 
 def _screen(
-    setup: ft.Setup, start: ft.Candidate, cal: Sequence[Recording], val: Sequence[Recording]
+    setup: ft.Setup, cal: Sequence[Recording], val: Sequence[Recording]
 ) -> tuple[list[Recording], list[Recording], list[Exclusion]]:
     """Calibration and validation recordings with their bad reference samples excluded."""
-    if not any(s.reference for s in setup.sensors.values()):
-        return list(cal), list(val), []
-    model = {}
-    for r in [*cal, *val]:
-        p = ft.predict(setup, start, r)
-        model[r.name] = {
-            ch: np.interp(r.trace.time_s, p.result.time_s, p.result.node(s.node))
-            for ch, s in setup.sensors.items()
-            if ch in r.measured_K
-        }
-    cal_ok, ex_cal = screen_reference(cal, setup.sensors, model)
-    val_ok, ex_val = screen_reference(val, setup.sensors, model)
+    cal_ok, ex_cal = screen_reference(cal, setup.sensors)
+    val_ok, ex_val = screen_reference(val, setup.sensors)
     # A file that calibrates and validates is listed once.
     return cal_ok, val_ok, list(dict.fromkeys([*ex_cal, *ex_val]))
 
