@@ -210,7 +210,7 @@ def test_broken_thermocouples_are_excluded_and_said_why(vehicle):
     rec = _thermocouple_recording(vehicle)
     sensors = {VB: Sensor(VB, "valve_bridge", 0.2, 1.0, "stated"),
                HJ: Sensor(HJ, "head_jacket", 0.1, 3.0, "stated")}  # fmt: skip
-    clean, none = screen_reference([rec], sensors)
+    _, none = screen_reference([rec], sensors)
     assert none == []  # sound thermocouples pass every check
     vb = rec.measured_K[VB].copy()
     vb[100:130] = np.nan  # a gap
@@ -241,7 +241,7 @@ def test_calibrate_fits_thermocouples_end_to_end(tmp_path, vehicle, capsys):
     rec = _thermocouple_recording(vehicle, 1)
     df = pd.DataFrame(rec.signals)
     df["liner_tc_degC"] = df[HJ] + 0.5  # a further thermocouple, mapped to a node by hand
-    df.loc[900:1020, VB] = df.loc[899, VB]  # open circuit: held for 121 s (NEDC: driving)
+    df.loc[300:420, VB] = df.loc[299, VB]  # open circuit: held for 121 s (NEDC: driving)
     cal = tmp_path / "bench.csv"
     df.to_csv(cal, index=False)
     got = read_recording(cal, channel_map={"liner_tc_degC": "head_jacket"})
@@ -249,10 +249,11 @@ def test_calibrate_fits_thermocouples_end_to_end(tmp_path, vehicle, capsys):
     out = tmp_path / "out"
     rc = main(["calibrate", str(cal), "--vehicle", str(reference_vehicle_path()), "--out",
                str(out), "--quick", "--rounds", "0", "--dt", "4", "--workers", "1",
-               "--channel-map", "liner_tc_degC=head_jacket", "--sensor-lag", f"{VB}=1.5"])  # fmt: skip
+               "--channel-map", "liner_tc_degC=head_jacket",
+               "--sensor-lag", f"{VB}=1.5"])  # fmt: skip
     assert rc == 0
     text = capsys.readouterr().out
-    assert f"excluded bench[:" in text and "stuck" in text
+    assert "excluded bench[:" in text and "stuck" in text
     rep = json.loads((out / "report.json").read_text())
     assert rep["channels"][0] == CH and set(rep["channels"]) == {CH, VB, HJ, "liner_tc_degC"}
     assert rep["sensors"][VB]["tau_s"] == 1.5 and rep["sensors"][HJ]["tau_s"] == 3.0
@@ -262,7 +263,7 @@ def test_calibrate_fits_thermocouples_end_to_end(tmp_path, vehicle, capsys):
     assert [s["stage"] for s in rep["baseline"]["stages"]] == [
         "warmup", "hot", "thermostat", "reference", "all"]  # fmt: skip
     stuck = [e for e in rep["reference_exclusions"] if e["reason"] == "stuck"]
-    assert stuck and stuck[0]["channel"] == VB and stuck[0]["t0_s"] == pytest.approx(899, abs=1)
+    assert stuck and stuck[0]["channel"] == VB and stuck[0]["t0_s"] == pytest.approx(299, abs=1)
     assert set(rep["priors"]) >= set(REFERENCE)
     md = (out / "report.md").read_text()
     for section in ("## Channels", "## Reference samples excluded", "## Priors and posterior",
