@@ -38,12 +38,15 @@ nav:
   - Controls developers:
       - The CAN contract: can-contract.md
       - Plausibility and fallback: supervision.md
+      - The uncertainty of each output: sigma.md
       - Warm start and the state file: warm-start.md
+      - Bad input, files and limits: bad-input.md
   - Thermal and calibration:
       - The model and its physics: model.md
       - Import and replay: replay.md
       - Replay results: replay-output.md
       - Calibration: calibration.md
+      - Accuracy of the outputs: accuracy.md
       - Fleet scale: fleet.md
   - Reference:
       - Python API: api.md

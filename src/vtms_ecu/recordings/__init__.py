@@ -16,17 +16,26 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from .frames import Frame, table_frames
     from .logformats import LOG_FORMATS, ReadStats, log_format, read_frames, write_log
-    from .tables import GENERIC_COLUMNS, OPTIONAL_COLUMNS, PRESETS, read_recording
+    from .tables import (
+        GENERIC_COLUMNS,
+        OPTIONAL_COLUMNS,
+        PHYSICAL_RANGES,
+        PRESETS,
+        check_table,
+        read_recording,
+    )
 
 __all__ = [
     "GENERIC_COLUMNS",
     "LOG_FORMATS",
     "OPTIONAL_COLUMNS",
+    "PHYSICAL_RANGES",
     "PRESETS",
     "PRESET_NAMES",
     "Frame",
     "ImportSummary",
     "ReadStats",
+    "check_table",
     "import_recording",
     "log_format",
     "read_frames",
@@ -50,7 +59,9 @@ _LAZY = {
     "write_log": "logformats",
     "GENERIC_COLUMNS": "tables",
     "OPTIONAL_COLUMNS": "tables",
+    "PHYSICAL_RANGES": "tables",
     "PRESETS": "tables",
+    "check_table": "tables",
     "read_recording": "tables",
 }
 
@@ -71,6 +82,7 @@ class ImportSummary:
     frames: int
     messages: tuple[str, ...]
     out: Path
+    repairs: tuple[str, ...] = ()  # what check_table repaired in the table, one line each
 
 
 def import_recording(
@@ -98,4 +110,7 @@ def import_recording(
     write_log(out_path, frames)
     ids = {f.arbitration_id for f in frames}
     names = tuple(m.name for m in database.messages if m.frame_id in ids)  # type: ignore[attr-defined]
-    return ImportSummary(len(df), float(df["time_s"].iloc[-1]), len(frames), names, out_path)
+    repairs = tuple(df.attrs.get("repairs", ()))
+    return ImportSummary(
+        len(df), float(df["time_s"].iloc[-1]), len(frames), names, out_path, repairs
+    )
