@@ -46,6 +46,7 @@ nav:
       - Import and replay: replay.md
       - Replay results: replay-output.md
       - Calibration: calibration.md
+      - Calibration on bench thermocouples: calibration-bench.md
       - Accuracy of the outputs: accuracy.md
       - Fleet scale: fleet.md
   - Reference:
