@@ -219,3 +219,28 @@ def test_a_file_without_a_structure_section_keeps_working(reference_mapping):
     u = vehicle_from_mapping(data).uncertainty
     assert all(s.source.startswith("default") for s in u.structure)
     assert {s.output for s in u.structure} == set(OUTPUTS)
+
+
+def test_a_model_held_off_its_sensor_by_the_gate_gets_the_sigma_of_that_gap():
+    # A warm start trusted to 1 K while the sensor reads 6 K off, the engine stopped: the
+    # innovation (6 K) is beyond the gate (5 sigma of ~1.1 K), so no correction comes; the gap
+    # must still show in the sigma, through the innovation term, not leave it at ~1 K.
+    vehicle = load_vehicle()
+    model = Model(vehicle.thermal)
+    obs = Observer(model, uncertainty=vehicle.uncertainty)
+    state = State.uniform(330.0)
+    obs.reset(std_K=np.full(len(state.temps_K), 1.0), exact=True)
+    out = OutputSigma(vehicle.uncertainty)
+    before = out.sigmas_K(obs, state.temps_K, 0.0)[2]
+    off = Inputs(0.0, 0.0, 0.0, 293.15, False)
+    for _ in range(round(60.0 / DT)):
+        step = obs.step(state, off, DT, float(state.temps_K[ENGINE_OUTLET]) + 6.0)
+        assert not step.corrected  # gated: the covariance says 1 K, the sensor says 6
+        state = step.state
+        sigma = out.sigmas_K(obs, state.temps_K, DT)
+    i = OUTPUTS.index("coolant_engine_out_model")
+    # after 2 of the innovation's 30 s time constants, rms ~ 0.86 x 6 K, times its fraction
+    fraction = next(
+        t.innovation_fraction for t in vehicle.uncertainty.structure if t.output == OUTPUTS[i]
+    )
+    assert sigma[i] > 0.8 * 6.0 * fraction > before

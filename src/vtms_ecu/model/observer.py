@@ -155,8 +155,8 @@ class Observer:
         self._h = np.zeros(n)
         self._h[p.measured_node] = 1.0
         self.theta = 0.0
-        #: Mean square of the used innovations [K^2] (first-order lag, innovation_time_s):
-        #: how well the model tracks its sensor, kept across resets.
+        #: Mean square of the innovations, gated ones too [K^2] (first-order lag,
+        #: innovation_time_s): how well the model tracks its sensor, kept across resets.
         self.innovation_ms_K2 = 0.0
         self._f: FloatArray | None = None
         self._f_age_s = math.inf
@@ -256,10 +256,12 @@ class Observer:
                     self.theta = min(max(self.theta + float(dx[n]), -lim), lim)
                 corrected = True
                 self.updates += 1
-                a = min(dt_s / p.innovation_time_s, 1.0)
-                self.innovation_ms_K2 += a * (innovation * innovation - self.innovation_ms_K2)
             else:
                 self.rejected += 1
+            # Every innovation counts, the gated ones too: a model held off its sensor by a
+            # covariance too small to accept the correction is exactly what this term is for.
+            a = min(dt_s / p.innovation_time_s, 1.0)
+            self.innovation_ms_K2 += a * (innovation * innovation - self.innovation_ms_K2)
         if not corrected or self.updates % 64 == 0:
             cov.condition()
         out = State(x1, new.pellet_K, new.opening, new.fan_on)
