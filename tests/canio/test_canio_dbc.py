@@ -177,7 +177,8 @@ def test_status_value_tables_agree_with_the_enums(db):
 
 def test_fault_flags_value_table_and_comment_agree_with_the_intflag(db):
     signal = db.get_message_by_name("VirtualTempStatus").get_signal_by_name("FaultFlags")
-    assert signal.length == 16 == len(FaultFlag)
+    assert signal.length == 24  # 21 faults, bits 21-23 reserved
+    assert max(FaultFlag).bit_length() == len(FaultFlag) == 21  # one bit each, no gaps
     table = {int(k): str(v) for k, v in signal.choices.items()}
     assert table.pop(0) == "NoFault"
     assert {k: enum_member_name(v) for k, v in table.items()} == {
@@ -188,7 +189,7 @@ def test_fault_flags_value_table_and_comment_agree_with_the_intflag(db):
         f.value: f.name for f in FaultFlag
     }
     # And in bit order, bit 0 first.
-    assert [int(bit) for bit in commented] == list(range(16))
+    assert [int(bit) for bit in commented] == list(range(len(FaultFlag)))
     assert FaultFlag.ENGINE_DATA_TIMEOUT == 1
     assert FaultFlag.INPUT_COMBINATION_IMPLAUSIBLE == 1 << 15
 
@@ -287,9 +288,9 @@ def test_dbc_with_an_extra_output_signal(tmp_path):
     path = edited_dbc(
         tmp_path,
         lambda t: t.replace(
-            ' SG_ LoopLag : 40|16@1+ (0.1,0) [0|6553.5] "ms" VehicleECU\n',
-            ' SG_ LoopLag : 40|16@1+ (0.1,0) [0|6553.5] "ms" VehicleECU\n'
-            ' SG_ Spare : 56|8@1+ (1,0) [0|255] "" VehicleECU\n',
+            ' SG_ LoopLag : 48|16@1+ (0.1,0) [0|6553.5] "ms" VehicleECU\n',
+            ' SG_ LoopLag : 48|16@1+ (0.1,0) [0|6553.5] "ms" VehicleECU\n'
+            ' SG_ Spare : 22|2@1+ (1,0) [0|3] "" VehicleECU\n',
         ),
     )
     with pytest.raises(DbcError, match=r"unexpected signal VirtualTempStatus\.Spare"):

@@ -272,8 +272,9 @@ def _table_problems(message_name: str, signal: Signal, table: type[Enum]) -> lis
 
 
 def _fault_flag_problems(message_name: str, signal: Signal) -> list[str]:
-    if signal.length != len(FaultFlag):
-        return [f"{message_name}.{signal.name} must be {len(FaultFlag)} bits"]
+    need = max(int(flag) for flag in FaultFlag).bit_length()
+    if signal.length < need:  # the bits above the highest fault are reserved (zero)
+        return [f"{message_name}.{signal.name} must have at least {need} bits"]
     choices = {int(raw): str(text) for raw, text in (signal.choices or {}).items() if raw != 0}
     wanted = {int(flag): flag.name for flag in FaultFlag}
     got = {raw: enum_member_name(text) for raw, text in choices.items()}

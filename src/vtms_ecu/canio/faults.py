@@ -22,7 +22,10 @@ __all__ = [
 
 
 class FaultFlag(IntFlag):
-    """Bits of the 16-bit ``FaultFlags`` signal; a set bit means the fault is active."""
+    """Bits of the 24-bit ``FaultFlags`` signal; a set bit means the fault is active.
+
+    Bits 16-20 are the physical consistency checks of :mod:`vtms_ecu.supervision.arbitration`;
+    bits 21-23 are reserved (zero)."""
 
     ENGINE_DATA_TIMEOUT = 1 << 0
     ENGINE_DATA_E2E = 1 << 1
@@ -40,6 +43,11 @@ class FaultFlag(IntFlag):
     LOOP_OVERRUN = 1 << 13
     RESTORED_STATE_UNTRUSTED = 1 << 14
     INPUT_COMBINATION_IMPLAUSIBLE = 1 << 15
+    COOLANT_SENSOR_IRRATIONAL = 1 << 16
+    VALVE_BRIDGE_BELOW_COOLANT = 1 << 17
+    METAL_BELOW_COOLANT = 1 << 18
+    NODE_BELOW_AMBIENT = 1 << 19
+    OUTPUT_BEYOND_PHYSICS = 1 << 20
 
 
 class Qualifier(IntEnum):
