@@ -44,8 +44,20 @@ from vtms_ecu.model.linalg import FloatArray
 from vtms_ecu.model.network import Inputs, Model, State
 from vtms_ecu.model.observer import Observer, hot_state, reinitialise
 from vtms_ecu.model.output_sigma import OutputSigma
-from vtms_ecu.model.params import ENGINE_OUTLET, N_NODES
+from vtms_ecu.model.params import (
+    COOLANT,
+    ENGINE_OUTLET,
+    HEAD_JACKET,
+    N_NODES,
+    NODE_INDEX,
+    OIL,
+    SOLIDS,
+    VALVE_BRIDGE,
+    ThermalParams,
+)
+from vtms_ecu.model.reference import OpenLoopReference
 from vtms_ecu.persistence.warmstart import StartKind, StartParams, StartPlan, plan_start
+from vtms_ecu.supervision.arbitration import StateFacts
 from vtms_ecu.supervision.model_monitor import ModelCheck
 from vtms_ecu.supervision.sigma import NOT_AVAILABLE, OutputConvergence, OutputSigmas, SigmaRule
 from vtms_ecu.supervision.supervisor import (
@@ -79,6 +91,33 @@ GAP_LIMIT_S = 10.0
 #: Bounds of every node of a sane model state [K]: far beyond any engine, short of nonsense.
 STATE_BOUNDS_K = (150.0, 2000.0)
 _INVALID = ModelCheck(math.nan, False, False, math.nan, math.nan)
+#: While one of these is set the sensor is not trusted: the open-loop reference is not re-seeded.
+_UNTRUSTED = FaultFlag.COOLANT_SENSOR_IRRATIONAL | FaultFlag.COOLANT_SENSOR_FAULT
+
+
+def metal_coolant_pairs(params: ThermalParams) -> tuple[tuple[int, int], ...]:
+    """(metal, coolant) node pairs the state check compares: each wall-heated solid other than
+    the valve bridge (checked on its own) with every coolant node it gives heat to."""
+    heated = {node for node, share in params.heat_input.split if share > 0}
+    solids = {NODE_INDEX[n] for n in SOLIDS} - {VALVE_BRIDGE}
+    coolant = {NODE_INDEX[n] for n in COOLANT}
+    return tuple(
+        sorted(
+            {
+                (c.node_a, c.node_b)
+                for c in params.convection
+                if c.node_a in heated & solids and c.node_b in coolant
+            }
+        )
+    )
+
+
+def state_facts(temps: FloatArray, pairs: tuple[tuple[int, int], ...]) -> StateFacts:
+    """What the supervision's state checks need of ``temps`` [K]."""
+    lead = min((float(temps[a] - temps[b]) for a, b in pairs), default=math.inf)
+    return StateFacts(
+        float(temps[VALVE_BRIDGE]), float(temps[HEAD_JACKET]), lead, float(temps.min())
+    )
 
 
 def supervision_params_for(vehicle: Vehicle) -> SupervisionParams:
@@ -116,6 +155,9 @@ class ServiceCore:
         # State correction from the coolant sensor; its covariance carries the parameters' part.
         self._observer = Observer(self._model, uncertainty=vehicle.uncertainty)
         self._output_sigma = OutputSigma(vehicle.uncertainty)
+        # The energy balance without the sensor, for the arbitration (model/reference.py).
+        self._reference = OpenLoopReference(Model(vehicle.thermal))
+        self._metal_pairs = metal_coolant_pairs(vehicle.thermal)
         self._cycle_ns = {name: cycle_time_ns(db, name) for name in INPUT_MESSAGES}
         self._supervision_params = supervision or supervision_params_for(vehicle)
         self._sigma_rule = SigmaRule.from_limits(vehicle.uncertainty.limits_K)
@@ -278,15 +320,16 @@ class ServiceCore:
                 running=running_inputs(verdict),
             )
             _log.info(plan.log_line())
-        self._apply_plan(plan, keep_heat_bias=False)
+        self._apply_plan(plan, keep_heat_bias=False, t_ns=t_ns)
         _log.info(
             "model_started kind=%s initial_degC=%.1f",
             plan.kind.value,
             K_to_degc(float(plan.state.temps_K[ENGINE_OUTLET])),
         )
 
-    def _apply_plan(self, plan: StartPlan, keep_heat_bias: bool) -> None:
+    def _apply_plan(self, plan: StartPlan, keep_heat_bias: bool, t_ns: int) -> None:
         self._state = plan.state
+        self._reference.seed(plan.state, t_ns)
         self._start_kind = plan.kind
         self._observer.reset(keep_heat_bias=keep_heat_bias, std_K=np.array(plan.std_K), exact=True)
         if not keep_heat_bias:
@@ -301,7 +344,7 @@ class ServiceCore:
             self._start_kind = plan.kind  # confirmed: state and covariance kept
         else:
             self._count["model.reinit"] += 1
-            self._apply_plan(plan, keep_heat_bias=True)
+            self._apply_plan(plan, keep_heat_bias=True, t_ns=t_ns)
 
     def _log_waiting(self, t_ns: int) -> None:
         """One log line per cause the start waits for (not one per tick)."""
@@ -332,6 +375,7 @@ class ServiceCore:
             self._reinit(verdict, t_ns, f"step failed: {exc}")
             return self._supervisor.on_model(t_ns, _INVALID)
         self._count["model.steps"] += 1
+        self._reference.step(inputs, dt_s)
         self._innovation_K = float(observed.innovation_K)
         state, info = observed.state, observed.info
         temps = state.temps_K
@@ -354,8 +398,20 @@ class ServiceCore:
                 info.stored_J,
                 float(temps[ENGINE_OUTLET]),
                 OutputSigmas(*sigma),
+                temp_engine_out_reference_K=self._reference.engine_out_K(),
+                facts=state_facts(temps, self._metal_pairs),
+                outputs_K=(
+                    float(temps[HEAD_JACKET]),
+                    float(temps[VALVE_BRIDGE]),
+                    float(temps[ENGINE_OUTLET]),
+                    float(temps[OIL]),
+                ),
             ),
         )
+        if final.arbitration:
+            self._limiter.log(
+                logging.WARNING, "arbitration", t_ns, "arbitration", decision=final.arbitration
+            )
         if final.reinit_K is not None:
             self._count["model.reinit"] += 1
             self._limiter.log(
@@ -369,6 +425,9 @@ class ServiceCore:
                 state = reinitialise(state, final.reinit_K)
                 self._observer.reset(keep_heat_bias=True, std_K=self._node_std_K())
             self._update_sigma(state)
+            self._reference.seed(state, t_ns)
+        elif not final.faults & _UNTRUSTED:
+            self._reference.reseed_due(t_ns, state)
         self._state = state
         return final
 
@@ -378,6 +437,7 @@ class ServiceCore:
         self._state = self._hot_state(verdict.initial_temp_K, Inputs(**verdict.inputs))  # type: ignore[arg-type]
         self._observer.reset(std_K=self._lead_std_K(self._state))
         self._update_sigma(self._state)
+        self._reference.seed(self._state, t_ns)
         self._limiter.log(logging.ERROR, "model_reinit", t_ns, "model_reinit", reason=reason)
 
     # ------------------------------------------------------------------ discontinuities
@@ -420,6 +480,7 @@ class ServiceCore:
         self._last_tick_ns = None
         self._verdict = None
         self._observer.reset()
+        self._reference.clear()
         self._model_sigma_K = None  # no model until the restart: no sigma
         _log.info(
             "discontinuity gap_s=%s action=%s", "unknown" if gap_s is None else f"{gap_s:g}", kind
@@ -527,6 +588,8 @@ class ServiceCore:
             self._observer.reset()
             self._observer.theta = bias
             self._update_sigma(state)
+            # The open-loop reference keeps its own history: a state from outside is not
+            # evidence of the energy balance.
 
     # ------------------------------------------------------------------ readers
     @property

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import TypeGuard
 
 from vtms_ecu.canio.faults import FaultFlag
+from vtms_ecu.supervision.arbitration import ArbitrationParams
 from vtms_ecu.supervision.checks import Debounce, RateLimit
 from vtms_ecu.supervision.model_monitor import ModelMonitorParams
 
@@ -61,7 +62,9 @@ VEHICLE_DATA_FAULTS = FaultFlag.VEHICLE_DATA_TIMEOUT | FaultFlag.VEHICLE_DATA_E2
 VEHICLE_SPEED_FAULTS = VEHICLE_DATA_FAULTS | FaultFlag.VEHICLE_SPEED_IMPLAUSIBLE
 AMBIENT_FAULTS = VEHICLE_DATA_FAULTS | FaultFlag.AMBIENT_TEMP_IMPLAUSIBLE
 COOLANT_DATA_FAULTS = FaultFlag.COOLANT_DATA_TIMEOUT | FaultFlag.COOLANT_DATA_E2E
-COOLANT_SENSOR_FAULTS = COOLANT_DATA_FAULTS | FaultFlag.COOLANT_SENSOR_FAULT
+COOLANT_SENSOR_FAULTS = (
+    COOLANT_DATA_FAULTS | FaultFlag.COOLANT_SENSOR_FAULT | FaultFlag.COOLANT_SENSOR_IRRATIONAL
+)
 
 _RPM = 2.0 * math.pi / 60.0
 
@@ -129,6 +132,7 @@ class SupervisionParams:
     frozen_sensor_span_K: float = 0.5
     frozen_model_span_K: float = 10.0
     model: ModelMonitorParams = field(default_factory=ModelMonitorParams)
+    arbitration: ArbitrationParams = field(default_factory=ArbitrationParams)
     # Once a plausible coolant temperature is there, the start waits this long for the other
     # inputs (five cycles of the 100 ms messages) before it takes their substitutes.
     start_inputs_wait_s: float = 0.5

@@ -25,6 +25,7 @@ import numpy as np
 from vtms_ecu.supervision.checks import Debounce, Hold
 
 if TYPE_CHECKING:  # supervision.sigma imports the verdicts, which import this module's users
+    from vtms_ecu.supervision.arbitration import StateFacts
     from vtms_ecu.supervision.sigma import OutputSigmas
 
 __all__ = ["ModelCheck", "ModelMonitor", "ModelMonitorParams", "ModelStatus"]
@@ -42,6 +43,9 @@ class ModelCheck:
     difference step by step is how far the model *wanted* to move, which the frozen-sensor check
     needs even while the observer holds the model on a stuck sensor. ``sigma_K`` is the
     1-sigma of each published output after the step (:mod:`~vtms_ecu.supervision.sigma`).
+    ``temp_engine_out_reference_K`` is the open-loop reference's engine-out (the energy
+    balance without the sensor), ``facts`` what the state checks need and ``outputs_K`` the
+    published outputs (:mod:`~vtms_ecu.supervision.arbitration`); None: not checked.
     """
 
     temp_engine_out_model_K: float
@@ -53,6 +57,9 @@ class ModelCheck:
     energy_scale_J: float = 0.0
     temp_engine_out_corrected_K: float | None = None
     sigma_K: OutputSigmas | None = None
+    temp_engine_out_reference_K: float | None = None
+    facts: StateFacts | None = None
+    outputs_K: tuple[float, float, float, float] | None = None
 
     @classmethod
     def from_step(
@@ -65,6 +72,9 @@ class ModelCheck:
         stored_J: float = 0.0,
         temp_engine_out_corrected_K: float | None = None,
         sigma_K: OutputSigmas | None = None,
+        temp_engine_out_reference_K: float | None = None,
+        facts: StateFacts | None = None,
+        outputs_K: tuple[float, float, float, float] | None = None,
     ) -> ModelCheck:
         """Build from the state's node temperatures and the step's energy figures."""
         temps = np.asarray(temps_K, dtype=np.float64)
@@ -81,6 +91,9 @@ class ModelCheck:
             energy_scale_J=scale if math.isfinite(scale) else 0.0,
             temp_engine_out_corrected_K=temp_engine_out_corrected_K,
             sigma_K=sigma_K,
+            temp_engine_out_reference_K=temp_engine_out_reference_K,
+            facts=facts,
+            outputs_K=outputs_K,
         )
 
 

@@ -45,6 +45,13 @@ Rules (the fallback table in the README lists them with their detection times):
   the published mode is the worst target of the last ``recovery_s`` (hysteresis). Qualifiers
   follow the mode (INIT 3, NORMAL 0, DEGRADED 1, FALLBACK 2); while the sensor is not
   plausible ``CoolantTempEngineOutModel`` is its substitute (qualifier 2).
+* **arbitration** (:mod:`~vtms_ecu.supervision.arbitration`): a coolant sensor that leaves
+  the model after a jump, reads colder than the energy balance allows or below ambient while
+  fuel burns is suspect (``CoolantSensorIrrational``): not used, the engine-out output is the
+  model's substitute, until it agrees with the model again; a divergence re-initialises from
+  the sensor only when the sensor is consistent with the physics. The state checks and the
+  3-sigma bound rule add their own bits every tick (DEGRADED; an output beyond its bound is
+  never Valid).
 * **uncertainty and convergence** (:mod:`~vtms_ecu.supervision.sigma`, with a ``sigma_rule``):
   an output whose latest sigma (:attr:`ModelCheck.sigma_K`) is above its limit, or that has
   none yet, is at least Degraded; it has converged (:attr:`Supervisor.converged`) once its
@@ -58,6 +65,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 
 from vtms_ecu.canio.faults import E2E_FAULT, TIMEOUT_FAULT, FaultFlag, Qualifier, ServiceMode
+from vtms_ecu.supervision.arbitration import SensorArbiter, StateChecks, beyond_bounds
 from vtms_ecu.supervision.checks import FrozenCheck, Hold, RateCheck
 from vtms_ecu.supervision.diagnostics import FaultStatistics
 from vtms_ecu.supervision.inputs import (
@@ -112,6 +120,21 @@ _VEHICLE_SPEED = VEHICLE_SPEED_FAULTS.value
 _AMBIENT = AMBIENT_FAULTS.value
 _COOLANT_DATA = COOLANT_DATA_FAULTS.value
 _COOLANT_SENSOR = COOLANT_SENSOR_FAULTS.value
+_BMEP_FUEL_CUT_Pa = -0.5e5  # below this BMEP the engine is motored (overrun fuel cut)
+
+
+def _fuel_burning(inputs: Mapping[str, SiValue]) -> bool:
+    """The engine runs and is not motored: fuel burns (the model's inputs, substitutes too)."""
+    bmep = inputs.get("bmep_Pa")
+    return (
+        inputs.get("engine_running") is True
+        and is_number(bmep)
+        and float(bmep) >= _BMEP_FUEL_CUT_Pa
+    )
+
+
+def _fields(q: Qualifiers) -> tuple[Qualifier, Qualifier, Qualifier, Qualifier]:
+    return (q.stagnant_coolant, q.valve_bridge, q.coolant_engine_out_model, q.oil)
 
 
 @dataclass
@@ -173,6 +196,10 @@ class Supervisor:
     _last: TickVerdict | None = field(init=False, default=None)
     _sigma: OutputSigmas | None = field(init=False, default=None)
     _first_coolant_ns: int | None = field(init=False, default=None)
+    _arbiter: SensorArbiter = field(init=False)
+    _state_checks: StateChecks = field(init=False)
+    _fuel_s: float = field(init=False, default=0.0)  # fuel burnt since the engine started [s]
+    _fuel_prev_ns: int | None = field(init=False, default=None)
     #: A stored state exists to start from without a coolant measurement (set by the service).
     unmeasured_start: bool = field(init=False, default=False)
 
@@ -205,6 +232,8 @@ class Supervisor:
         )
         self._combination = CombinationCheck(p)
         self._monitor = ModelMonitor(p.model)
+        self._arbiter = SensorArbiter(p.arbitration)
+        self._state_checks = StateChecks(p.arbitration)
 
     @property
     def startup_window_ns(self) -> int:
@@ -321,9 +350,14 @@ class Supervisor:
             faults |= FaultFlag.RESTORED_STATE_UNTRUSTED.value
         if self._divergence:
             faults |= FaultFlag.MODEL_DIVERGENCE.value
+        if self._arbiter.suspect:
+            faults |= FaultFlag.COOLANT_SENSOR_IRRATIONAL.value
 
         inputs, substituted = self._inputs(t_ns, faults)
+        self._count_fuel(t_ns, inputs)
         measured = self._measurement_K(t_ns, faults)
+        if self._initialised and self._arbiter.jump_pending:
+            measured = None  # the arbitration judges the level after a jump first
         start_model = False
         if not self._initialised and self._start_due(t_ns, faults, measured):
             self._initialised = start_model = True
@@ -429,22 +463,72 @@ class Supervisor:
             self._frozen.update(t_ns, raw, self._model_path_K, flowing)
         measured = tick.measurement_K
         self._sigma = check.sigma_K
+        faults = tick.faults
+        fuel = _fuel_burning(tick.inputs)
+        ambient = tick.inputs.get("temp_ambient_K")
+        ambient_K = float(ambient) if is_number(ambient) else self.params.conservative_ambient_K
+        reference = check.temp_engine_out_reference_K
+        arb = self._arbiter.update(
+            t_ns,
+            self._sensor_K(t_ns, faults) if check.temps_finite else None,
+            self._jump_active(t_ns),
+            check.temp_engine_out_model_K,
+            reference,
+            fuel,
+            self._fuel_s,
+            ambient_K,
+        )
+        arbitration = arb.reason if arb.raised or arb.cleared else ""
+        if arb.suspect:
+            faults |= FaultFlag.COOLANT_SENSOR_IRRATIONAL
+            measured = None
         status = self._monitor.update(t_ns, check, measured)
         self._divergence = status.divergence_active
-        faults = tick.faults
         reinit_K: float | None = None
         if status.invalid:
             self._model_invalid.trigger(t_ns)
             faults |= FaultFlag.MODEL_STATE_INVALID
             reinit_K = tick.initial_temp_K
         elif status.diverged and measured is not None:
-            reinit_K = measured
+            believed, why = self._arbiter.believe(
+                measured, check.temp_engine_out_model_K, reference, fuel
+            )
+            if believed:
+                reinit_K = measured
+                arbitration = f"re-initialised from the sensor: {why}"
+            else:
+                self._arbiter.accuse(why)
+                faults |= FaultFlag.COOLANT_SENSOR_IRRATIONAL
+                measured = None
+                arbitration = why
         if status.divergence_active:
             faults |= FaultFlag.MODEL_DIVERGENCE
         if self._frozen.frozen(t_ns):
             faults |= FaultFlag.COOLANT_SENSOR_FAULT
             measured = None
+        faults |= self._state_checks.faults(check.facts, fuel, self._fuel_s, ambient_K)
+        beyond = (False, False, False, False)
+        if check.outputs_K is not None and check.facts is not None:
+            p = self.params.arbitration
+            warm = self._fuel_s >= p.warm_fuel_s
+            beyond = beyond_bounds(
+                check.outputs_K,
+                check.sigma_K,
+                check.facts.head_coolant_K,
+                ambient_K - p.ambient_margin_K if warm else None,
+                fuel,
+                p.sigma_factor,
+            )
+            if any(beyond):
+                faults |= FaultFlag.OUTPUT_BEYOND_PHYSICS
         mode, qualifiers, margin = self._publish(t_ns, faults, bool(tick.substituted))
+        if any(beyond):
+            qualifiers = Qualifiers(
+                *(
+                    Qualifier.DEGRADED if out and q is Qualifier.VALID else q
+                    for q, out in zip(_fields(qualifiers), beyond, strict=True)
+                )
+            )
         verdict = replace(
             tick,
             mode=mode,
@@ -455,9 +539,30 @@ class Supervisor:
             reinit_from_scratch=status.invalid,
             measurement_K=measured if reinit_K is None else None,
             reason=status.reason,
+            arbitration=arbitration,
         )
         self._last = verdict
         return verdict
+
+    def _count_fuel(self, t_ns: int, inputs: Mapping[str, SiValue]) -> None:
+        """Seconds of fuel burnt since the engine started (0 while it stands)."""
+        if inputs.get("engine_running") is not True:
+            self._fuel_s = 0.0
+        elif self._fuel_prev_ns is not None and _fuel_burning(inputs):
+            self._fuel_s += (t_ns - self._fuel_prev_ns) / _NS
+        self._fuel_prev_ns = t_ns
+
+    def _jump_active(self, t_ns: int) -> bool:
+        hold = self._signals["temp_coolant_engine_out_K"].rate_hold
+        return hold is not None and hold.active(t_ns)
+
+    def _sensor_K(self, t_ns: int, faults: int) -> float | None:
+        """The latest usable coolant reading for the arbitration: in range, not held by the
+        rate check, the message alive and intact; the arbitration's own verdict aside."""
+        if self._usable("temp_coolant_engine_out_K", t_ns, faults, _COOLANT_DATA):
+            value = self._signals["temp_coolant_engine_out_K"].value
+            return float(value) if is_number(value) else None
+        return None
 
     def _latest_ns(self) -> int:
         if self._last is not None:

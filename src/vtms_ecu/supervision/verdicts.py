@@ -54,7 +54,8 @@ class TickVerdict:
     ``reinit_K`` (from :meth:`Supervisor.on_model`) asks to re-initialise the model state from
     that coolant temperature: every node at it if ``reinit_from_scratch`` (the state was
     invalid), else the state shifted onto it (divergence). ``valve_bridge_margin_K`` is added
-    to the published valve bridge (non-zero in FALLBACK: it errs hot).
+    to the published valve bridge (non-zero in FALLBACK: it errs hot). ``arbitration`` says
+    what the model-sensor arbitration decided at this tick ("" nothing new), for the log.
     """
 
     t_ns: int
@@ -71,6 +72,7 @@ class TickVerdict:
     reinit_from_scratch: bool = False
     valve_bridge_margin_K: float = 0.0
     reason: str = ""
+    arbitration: str = ""
 
 
 @dataclass
