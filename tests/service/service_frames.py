@@ -17,6 +17,9 @@ NOMINAL: dict[str, dict[str, float]] = {
     "VehicleData": {"VehicleSpeed": 50.0, "AmbientTemp": 20.0},
     "CoolantData": {"CoolantTempEngineOut": 20.0, "CoolantPumpDuty": 127.5, "FanDuty": 0.0},
 }
+#: The same point with the engine warm: what a sensor reads after a minute or more at 8 bar
+#: (a coolant that stays at 20 degC that long is a stuck sensor: the fuel's heat warms it).
+WARM = {"CoolantData": {"CoolantTempEngineOut": 88.0}}
 
 
 class InputFrames:
@@ -34,8 +37,16 @@ class InputFrames:
         data = encoder.encode({**NOMINAL[name], **values})
         return can.Message(arbitration_id=encoder.frame_id, is_extended_id=False, data=data)
 
-    def nominal(self, t0_ns: int, t1_ns: int, skip: tuple[str, ...] = ()):
-        """Every input frame at its cycle in [t0, t1): (frame, t_ns), time-ordered."""
+    def nominal(
+        self,
+        t0_ns: int,
+        t1_ns: int,
+        skip: tuple[str, ...] = (),
+        values: dict[str, dict[str, float]] | None = None,
+    ):
+        """Every input frame at its cycle in [t0, t1): (frame, t_ns), time-ordered;
+        ``values`` overrides nominal values per message."""
+        values = values or {}
         out = []
         for name, cycle in self.cycle_ns.items():
             if name in skip:
@@ -45,4 +56,4 @@ class InputFrames:
                 out.append((t, list(self.cycle_ns).index(name), name))
                 t += cycle
         out.sort()
-        return [(self.frame(name), t) for t, _, name in out]
+        return [(self.frame(name, **values.get(name, {})), t) for t, _, name in out]

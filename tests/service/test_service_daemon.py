@@ -10,7 +10,7 @@ import threading
 import can
 import pytest
 from can.interfaces.virtual import VirtualBus
-from service_frames import MS, InputFrames
+from service_frames import MS, WARM, InputFrames
 
 from vtms_ecu.canio.dbc import OUTPUT_MESSAGES
 from vtms_ecu.canio.faults import FaultFlag
@@ -58,8 +58,8 @@ class Rig:
         )
         self.stop = threading.Event()
 
-    def schedule_nominal(self, t0_ns: int, t1_ns: int, skip=()) -> None:
-        for frame, t_ns in self.inputs.nominal(t0_ns, t1_ns, skip=skip):
+    def schedule_nominal(self, t0_ns: int, t1_ns: int, skip=(), values=None) -> None:
+        for frame, t_ns in self.inputs.nominal(t0_ns, t1_ns, skip=skip, values=values):
             self.clock.call_at(t_ns, lambda f=frame: self.vehicle_bus.send(f))
 
     def send_at(self, t_ns: int, frame: can.Message) -> None:
@@ -315,7 +315,7 @@ def test_notifier_without_socket_does_nothing() -> None:
 
 def test_status_line_every_minute(rig, caplog) -> None:
     caplog.set_level("INFO", logger="vtms_ecu.service.daemon")
-    rig.schedule_nominal(0, 61 * S)
+    rig.schedule_nominal(0, 61 * S, values=WARM)
     rig.run(61 * S)
     lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("status ")]
     assert len(lines) == 1

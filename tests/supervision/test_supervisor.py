@@ -194,6 +194,19 @@ def test_coolant_jump_flags_the_sensor_and_substitutes_the_model(harness: Harnes
     # The jump stays in the 1 s comparison window for a second: clear after 10-11 s.
     harness.run(2.0)
     assert not harness.last.faults & F.COOLANT_SENSOR_FAULT
+    # A coolant does not jump: the new level, 9 K from the model, is not the new reference.
+    # The sensor stays the suspect (arbitration), the model's engine-out its substitute.
+    during = harness.run(30.0)
+    assert all(v.faults & F.COOLANT_SENSOR_IRRATIONAL for v in during)
+    assert all(v.measurement_K is None and v.reinit_K is None for v in during)
+    assert {v.qualifiers.coolant_engine_out_model for v in during} == {Qualifier.SUBSTITUTE}
+    # Back to what the model says: believed again after rejoin_s (10 s) of agreement.
+    harness.values["CoolantData"]["temp_coolant_engine_out_K"] = 358.15  # a jump again
+    harness.run(12.0)  # its rate hold (10-11 s), then 10 s of agreement
+    assert harness.last.faults & F.COOLANT_SENSOR_IRRATIONAL
+    assert not harness.last.faults & F.COOLANT_SENSOR_FAULT
+    harness.run(10.0)
+    assert not harness.last.faults & F.COOLANT_SENSOR_IRRATIONAL
     harness.run(2.1)
     assert harness.last.mode is ServiceMode.NORMAL
 

@@ -96,10 +96,18 @@ _INVALID = ModelCheck(math.nan, False, False, math.nan, math.nan)
 _UNTRUSTED = FaultFlag.COOLANT_SENSOR_IRRATIONAL | FaultFlag.COOLANT_SENSOR_FAULT
 
 
+#: A solid whose share of the wall heat is at least this is heated from the gas side above
+#: all: it cannot sit below its coolant while fuel burns. Solids with a smaller share (the
+#: head body) are heated mostly by conduction and lose heat to the oil, which in a warm-up is
+#: colder than the coolant: they may sit a little below it (docs/arbitration.md).
+WALL_HEATED_SHARE_MIN = 0.25
+
+
 def metal_coolant_pairs(params: ThermalParams) -> tuple[tuple[int, int], ...]:
-    """(metal, coolant) node pairs the state check compares: each wall-heated solid other than
-    the valve bridge (checked on its own) with every coolant node it gives heat to."""
-    heated = {node for node, share in params.heat_input.split if share > 0}
+    """(metal, coolant) node pairs the state check compares: each solid heated from the gas
+    side above all (:data:`WALL_HEATED_SHARE_MIN`), the valve bridge aside (checked on its
+    own), with every coolant node it gives heat to."""
+    heated = {node for node, share in params.heat_input.split if share >= WALL_HEATED_SHARE_MIN}
     solids = {NODE_INDEX[n] for n in SOLIDS} - {VALVE_BRIDGE}
     coolant = {NODE_INDEX[n] for n in COOLANT}
     return tuple(
