@@ -167,6 +167,8 @@ class ServiceCore:
         # The energy balance without the sensor, for the arbitration (model/reference.py).
         self._reference = OpenLoopReference(Model(vehicle.thermal))
         self._metal_pairs = metal_coolant_pairs(vehicle.thermal)
+        p = self._observer.params
+        self._heat_bias_limit = p.heat_bias_limit if p.estimate_heat_bias else math.inf
         self._cycle_ns = {name: cycle_time_ns(db, name) for name in INPUT_MESSAGES}
         self._supervision_params = supervision or supervision_params_for(vehicle)
         self._sigma_rule = SigmaRule.from_limits(vehicle.uncertainty.limits_K)
@@ -182,6 +184,7 @@ class ServiceCore:
                 "model.steps",
                 "model.start",
                 "model.reinit",
+                "model.to_reference",
                 "gap.cool_down",
                 "gap.restart",
                 "tx.encode_error",
@@ -338,7 +341,7 @@ class ServiceCore:
 
     def _apply_plan(self, plan: StartPlan, keep_heat_bias: bool, t_ns: int) -> None:
         self._state = plan.state
-        self._reference.seed(plan.state, t_ns)
+        self._reference.seed(plan.state, t_ns, plan.heat_bias)
         self._start_kind = plan.kind
         self._observer.reset(keep_heat_bias=keep_heat_bias, std_K=np.array(plan.std_K), exact=True)
         if not keep_heat_bias:
@@ -415,6 +418,8 @@ class ServiceCore:
                     float(temps[ENGINE_OUTLET]),
                     float(temps[OIL]),
                 ),
+                heat_bias=float(self._observer.theta),
+                heat_bias_limit=self._heat_bias_limit,
             ),
         )
         if final.arbitration:
@@ -434,9 +439,16 @@ class ServiceCore:
                 state = reinitialise(state, final.reinit_K)
                 self._observer.reset(keep_heat_bias=True, std_K=self._node_std_K())
             self._update_sigma(state)
-            self._reference.seed(state, t_ns)
+            self._reference.seed(state, t_ns, self._observer.theta)
+        elif final.reinit_to_reference and self._reference.state() is not None:
+            # The sensor pulled the corrected state (and the heat bias) before it was found
+            # out: back to the energy balance without it, as uncertain as the state was.
+            self._count["model.to_reference"] += 1
+            state = self._reference.state()  # type: ignore[assignment]
+            self._observer.reset(keep_heat_bias=False, std_K=self._node_std_K())
+            self._update_sigma(state)
         elif not final.faults & _UNTRUSTED:
-            self._reference.reseed_due(t_ns, state)
+            self._reference.reseed_due(t_ns, state, self._observer.theta)
         self._state = state
         return final
 

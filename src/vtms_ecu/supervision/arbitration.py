@@ -12,6 +12,10 @@ it, the engine-out output is the model's substitute) when
   network on the same inputs without corrections) for ``cold_debounce_s``, once the reference
   is warm (``reference_warm_K``): the coolant cannot stay cold, or cool faster than the
   radiator and the ambient allow, while the fuel's heat goes into it;
+* **heat bias at its limit**: while fuel burns, the observer can follow the sensor only with
+  its heat bias pinned at the lower limit (``bias_pinned``: at least that share of the wall
+  heat the fuel gives taken away) for ``cold_debounce_s``: the sensor reads colder than any
+  plausible wall heat allows (a slow drift is caught here, long before the reference's limit);
 * **below ambient**: while fuel has burnt for ``warm_fuel_s``, the sensor reads below the
   ambient minus ``ambient_margin_K``.
 
@@ -19,7 +23,10 @@ The suspicion holds until the sensor agrees with the model again (within ``rejoi
 ``rejoin_s``). A divergence of model and sensor (:mod:`~vtms_ecu.supervision.model_monitor`)
 re-initialises the model from the sensor only when the sensor is consistent with the physics
 (:meth:`SensorArbiter.believe`): it reads hotter than the model (a re-initialisation that errs
-hot), no fuel burns (nothing to contradict it), or it agrees with the reference.
+hot), no fuel burns (nothing to contradict it), or the reference is nearer to the sensor than
+half the divergence (the energy balance sides with the sensor, not with the model). A sensor
+caught after it could pull the corrected state (not after a jump, which the rate hold kept
+from the observer) sends the state back to the reference.
 
 :class:`StateChecks` tests the state every tick, each rule its own fault bit: the valve bridge
 no colder than the head coolant it heats, the other wall-heated metal no colder than its
@@ -60,6 +67,8 @@ class ArbitrationParams:
     #: largest (reference - plant) of the five standard routes (docs/arbitration.md).
     cold_limit_K: float = 15.0
     cold_debounce_s: float = 10.0
+    #: The heat bias at this share of its limit counts as pinned there.
+    bias_pinned: float = 0.95
     #: The reference is judged from here on: the thermostat regulates, so its error is bounded.
     reference_warm_K: float = 343.15  # 70 degC
     #: Ambient sensor tolerance and the spread between the ambient sensor and the air the
@@ -80,6 +89,8 @@ class ArbiterStatus:
     raised: bool  # suspicion began at this tick
     cleared: bool  # suspicion ended at this tick
     reason: str = ""
+    #: The sensor dragged the corrected model before it was caught: go back to the reference.
+    to_reference: bool = False
 
 
 @dataclass
@@ -91,10 +102,12 @@ class SensorArbiter:
     reason: str = field(init=False, default="")
     _jumped: bool = field(init=False, default=False)
     _cold: Debounce = field(init=False)
+    _pinned: Debounce = field(init=False)
     _agree_since_ns: int | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
         self._cold = Debounce(round(self.params.cold_debounce_s * _NS), 0)
+        self._pinned = Debounce(round(self.params.cold_debounce_s * _NS), 0)
 
     def update(
         self,
@@ -106,9 +119,12 @@ class SensorArbiter:
         fuel_burning: bool,
         fuel_s: float,
         ambient_K: float,
+        heat_bias: float = 0.0,
+        heat_bias_limit: float = float("inf"),
     ) -> ArbiterStatus:
         """One tick. ``sensor_K``: the latest in-range reading (None: none usable, e.g. during
-        the rate hold); ``model_K``: the model's engine-out before any correction."""
+        the rate hold); ``model_K``: the model's engine-out before any correction;
+        ``heat_bias``: the observer's relative wall-heat correction (+-``heat_bias_limit``)."""
         p = self.params
         if jump_active:
             self._jumped = True
@@ -122,6 +138,7 @@ class SensorArbiter:
                 if t_ns - self._agree_since_ns >= round(p.rejoin_s * _NS):
                     self.suspect, self._jumped = False, False
                     self._cold.reset()
+                    self._pinned.reset()
                     self._agree_since_ns = None
                     self.reason = (
                         f"coolant sensor agrees with the model again ({sensor_K:.1f} K vs "
@@ -132,9 +149,11 @@ class SensorArbiter:
                 self._agree_since_ns = None
             return ArbiterStatus(True, False, False, self.reason)
         why = ""
+        jumped = False
         if self._jumped and not jump_active:
             self._jumped = False
             if abs(sensor_K - model_K) > p.rejoin_K:
+                jumped = True  # the rate hold kept it from the observer: nothing dragged
                 why = (
                     f"coolant sensor left the model after a jump ({sensor_K:.1f} K vs model "
                     f"{model_K:.1f} K)"
@@ -150,12 +169,18 @@ class SensorArbiter:
                 f"coolant sensor {sensor_K:.1f} K colder than the energy balance allows "
                 f"(open-loop reference {reference_K:.1f} K, fuel burning)"
             )
+        pinned = fuel_burning and heat_bias <= -p.bias_pinned * heat_bias_limit
+        if self._pinned.update(t_ns, pinned) and not why:
+            why = (
+                f"coolant sensor {sensor_K:.1f} K followed only with {-heat_bias:.0%} of the "
+                f"wall heat taken away (fuel burning)"
+            )
         if not why and fuel_s >= p.warm_fuel_s and sensor_K < ambient_K - p.ambient_margin_K:
             why = f"coolant sensor {sensor_K:.1f} K below ambient {ambient_K:.1f} K, fuel burning"
         if why:
             self.suspect, self.reason = True, why
             self._agree_since_ns = None
-            return ArbiterStatus(True, True, False, why)
+            return ArbiterStatus(True, True, False, why, to_reference=not jumped)
         return ArbiterStatus(False, False, False, "")
 
     def believe(
@@ -166,7 +191,7 @@ class SensorArbiter:
             return True, "sensor hotter than the model: the re-initialisation errs hot"
         if not fuel_burning:
             return True, "no fuel burning: no energy balance contradicts the sensor"
-        if reference_K is None or abs(sensor_K - reference_K) <= self.params.cold_limit_K:
+        if reference_K is None or abs(sensor_K - reference_K) < (model_K - sensor_K) / 2:
             ref = "none" if reference_K is None else f"{reference_K:.1f} K"
             return True, f"sensor consistent with the energy balance (open-loop reference {ref})"
         return False, (
@@ -187,6 +212,7 @@ class SensorArbiter:
     def reset(self) -> None:
         self.suspect, self.reason, self._jumped = False, "", False
         self._cold.reset()
+        self._pinned.reset()
         self._agree_since_ns = None
 
 
@@ -230,18 +256,17 @@ def beyond_bounds(
     fuel_burning: bool,
     sigma_factor: float,
 ) -> tuple[bool, bool, bool, bool]:
-    """Per output (stagnant, valve bridge, engine-out model, oil): more than ``sigma_factor``
-    sigma below its physical lower bound while fuel burns: the valve bridge's is the head
-    coolant it heats, every output's the ambient (``ambient_K`` None: not yet warm enough to
-    hold). A NaN sigma counts as zero: no band is no excuse."""
+    """Per output (stagnant, valve bridge, engine-out model, oil), while fuel burns: more than
+    ``sigma_factor`` sigma below the ambient (``ambient_K`` None: not warm enough yet for that
+    bound), or, for the valve bridge, below the head coolant it heats at all: both come from
+    the same state, and no uncertainty of the state makes heat flow from the coolant into the
+    metal that the gas heats. A NaN sigma counts as zero: no band is no excuse."""
     if not fuel_burning:
         return (False, False, False, False)
     sig = sigmas_K if sigmas_K is not None else (0.0, 0.0, 0.0, 0.0)
     out = []
-    for i, (value, s) in enumerate(zip(values_K, sig, strict=True)):
+    for value, s in zip(values_K, sig, strict=True):
         band = sigma_factor * (s if s == s else 0.0)
-        bound = head_coolant_K if i == 1 else -float("inf")
-        if ambient_K is not None:
-            bound = max(bound, ambient_K)
-        out.append(value < bound - band)
+        out.append(ambient_K is not None and value < ambient_K - band)
+    out[1] = out[1] or values_K[1] < head_coolant_K
     return (out[0], out[1], out[2], out[3])

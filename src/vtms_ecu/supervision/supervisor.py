@@ -477,8 +477,11 @@ class Supervisor:
             fuel,
             self._fuel_s,
             ambient_K,
+            check.heat_bias,
+            check.heat_bias_limit,
         )
         arbitration = arb.reason if arb.raised or arb.cleared else ""
+        to_reference = arb.raised and arb.to_reference
         if arb.suspect:
             faults |= FaultFlag.COOLANT_SENSOR_IRRATIONAL
             measured = None
@@ -498,6 +501,7 @@ class Supervisor:
                 arbitration = f"re-initialised from the sensor: {why}"
             else:
                 self._arbiter.accuse(why)
+                to_reference = True
                 faults |= FaultFlag.COOLANT_SENSOR_IRRATIONAL
                 measured = None
                 arbitration = why
@@ -540,6 +544,7 @@ class Supervisor:
             measurement_K=measured if reinit_K is None else None,
             reason=status.reason,
             arbitration=arbitration,
+            reinit_to_reference=to_reference and reinit_K is None,
         )
         self._last = verdict
         return verdict

@@ -55,7 +55,9 @@ class TickVerdict:
     that coolant temperature: every node at it if ``reinit_from_scratch`` (the state was
     invalid), else the state shifted onto it (divergence). ``valve_bridge_margin_K`` is added
     to the published valve bridge (non-zero in FALLBACK: it errs hot). ``arbitration`` says
-    what the model-sensor arbitration decided at this tick ("" nothing new), for the log.
+    what the model-sensor arbitration decided at this tick ("" nothing new), for the log;
+    ``reinit_to_reference`` asks to put the state back on the open-loop reference (a sensor
+    that dragged the corrected model before it was found out).
     """
 
     t_ns: int
@@ -73,6 +75,7 @@ class TickVerdict:
     valve_bridge_margin_K: float = 0.0
     reason: str = ""
     arbitration: str = ""
+    reinit_to_reference: bool = False
 
 
 @dataclass
