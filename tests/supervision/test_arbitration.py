@@ -35,7 +35,7 @@ HIGHWAY = {
 TRUE_COOLANT_DEGC = 90.0
 WARM_UP_S = 60.0  # the start's uncertainty of an engine found running is gone by ~25 s
 FAULT_S = 150.0
-DRIFT_S = 200.0  # 3 K/min: the heat bias is pinned at its limit after ~2 min (6 K)
+DRIFT_S = 260.0  # 3 K/min: 10 K below the open-loop reference after ~200 s, then debounce
 #: Outputs in VirtualTemps order of the qualifiers: stagnant, valve bridge, coolant model.
 OUTPUTS = ("StagnantCoolantTemp", "ValveBridgeTemp", "CoolantTempEngineOutModel")
 DBC_RESOLUTION_K = 0.1  # each published temperature and sigma is rounded to it
@@ -227,3 +227,5 @@ def test_state_checks_each_their_own_bit() -> None:
     assert checks.faults(cold, True, 1000.0, 293.15) == F.NODE_BELOW_AMBIENT
     assert checks.faults(cold, True, P.warm_fuel_s - 1.0, 293.15) == F(0)  # a soak remnant
     assert checks.faults(vb, False, 1000.0, 293.15) == F(0)  # no fuel: nothing heats it
+    # Just restarted: the heat flowed back into the metal while the engine stood.
+    assert checks.faults(metal, True, 1000.0, 293.15, burn_s=P.metal_settle_s - 1.0) == F(0)

@@ -167,8 +167,6 @@ class ServiceCore:
         # The energy balance without the sensor, for the arbitration (model/reference.py).
         self._reference = OpenLoopReference(Model(vehicle.thermal))
         self._metal_pairs = metal_coolant_pairs(vehicle.thermal)
-        p = self._observer.params
-        self._heat_bias_limit = p.heat_bias_limit if p.estimate_heat_bias else math.inf
         self._cycle_ns = {name: cycle_time_ns(db, name) for name in INPUT_MESSAGES}
         self._supervision_params = supervision or supervision_params_for(vehicle)
         self._sigma_rule = SigmaRule.from_limits(vehicle.uncertainty.limits_K)
@@ -418,8 +416,6 @@ class ServiceCore:
                     float(temps[ENGINE_OUTLET]),
                     float(temps[OIL]),
                 ),
-                heat_bias=float(self._observer.theta),
-                heat_bias_limit=self._heat_bias_limit,
             ),
         )
         if final.arbitration:

@@ -12,10 +12,6 @@ it, the engine-out output is the model's substitute) when
   network on the same inputs without corrections) for ``cold_debounce_s``, once the reference
   is warm (``reference_warm_K``): the coolant cannot stay cold, or cool faster than the
   radiator and the ambient allow, while the fuel's heat goes into it;
-* **heat bias at its limit**: while fuel burns, the observer can follow the sensor only with
-  its heat bias pinned at the lower limit (``bias_pinned``: at least that share of the wall
-  heat the fuel gives taken away) for ``cold_debounce_s``: the sensor reads colder than any
-  plausible wall heat allows (a slow drift is caught here, long before the reference's limit);
 * **below ambient**: while fuel has burnt for ``warm_fuel_s``, the sensor reads below the
   ambient minus ``ambient_margin_K``.
 
@@ -30,7 +26,9 @@ from the observer) sends the state back to the reference.
 
 :class:`StateChecks` tests the state every tick, each rule its own fault bit: the valve bridge
 no colder than the head coolant it heats, the other wall-heated metal no colder than its
-coolant (``metal_margin_K``), while fuel burns; no node below ambient minus
+coolant (``metal_margin_K``), once fuel has burnt without a break for ``metal_settle_s`` (while
+the engine stands the heat flows back from the coolant into the metal; after a restart the
+wall heat needs a few of the metal's time constants to lead again); no node below ambient minus
 ``ambient_margin_K`` once fuel has burnt ``warm_fuel_s``. :func:`beyond_bounds` says which
 published output lies more than ``sigma_factor`` sigma beyond its physical bound. Pure: time
 comes in as ``t_ns``.
@@ -63,12 +61,11 @@ class ArbitrationParams:
     #: the open-loop model's error over a short suspicion.
     rejoin_K: float = 3.0
     rejoin_s: float = 10.0  # held this long: one agreeing frame is no evidence
-    #: The sensor may read this far below the open-loop reference while fuel burns: above the
-    #: largest (reference - plant) of the five standard routes (docs/arbitration.md).
-    cold_limit_K: float = 15.0
+    #: The sensor may read this far below the open-loop reference while fuel burns: the
+    #: reference's own open-loop error over its horizon, measured on the five standard routes
+    #: of the independent plant (at most 6.3 K, docs/arbitration.md), with room to spare.
+    cold_limit_K: float = 10.0
     cold_debounce_s: float = 10.0
-    #: The heat bias at this share of its limit counts as pinned there.
-    bias_pinned: float = 0.95
     #: The reference is judged from here on: the thermostat regulates, so its error is bounded.
     reference_warm_K: float = 343.15  # 70 degC
     #: Ambient sensor tolerance and the spread between the ambient sensor and the air the
@@ -80,6 +77,8 @@ class ArbitrationParams:
     #: Round-off and the observer's correction of metal nodes; a metal colder than its coolant
     #: under load needs heat flowing into the metal from the coolant, which nothing drives.
     metal_margin_K: float = 1.0
+    #: The valve bridge's time constant is ~20 s at idle, a few seconds at load.
+    metal_settle_s: float = 20.0
     sigma_factor: float = 3.0  # beyond this many sigma of its bound: never Valid
 
 
@@ -102,12 +101,10 @@ class SensorArbiter:
     reason: str = field(init=False, default="")
     _jumped: bool = field(init=False, default=False)
     _cold: Debounce = field(init=False)
-    _pinned: Debounce = field(init=False)
     _agree_since_ns: int | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
         self._cold = Debounce(round(self.params.cold_debounce_s * _NS), 0)
-        self._pinned = Debounce(round(self.params.cold_debounce_s * _NS), 0)
 
     def update(
         self,
@@ -119,12 +116,9 @@ class SensorArbiter:
         fuel_burning: bool,
         fuel_s: float,
         ambient_K: float,
-        heat_bias: float = 0.0,
-        heat_bias_limit: float = float("inf"),
     ) -> ArbiterStatus:
         """One tick. ``sensor_K``: the latest in-range reading (None: none usable, e.g. during
-        the rate hold); ``model_K``: the model's engine-out before any correction;
-        ``heat_bias``: the observer's relative wall-heat correction (+-``heat_bias_limit``)."""
+        the rate hold); ``model_K``: the model's engine-out before any correction."""
         p = self.params
         if jump_active:
             self._jumped = True
@@ -138,7 +132,6 @@ class SensorArbiter:
                 if t_ns - self._agree_since_ns >= round(p.rejoin_s * _NS):
                     self.suspect, self._jumped = False, False
                     self._cold.reset()
-                    self._pinned.reset()
                     self._agree_since_ns = None
                     self.reason = (
                         f"coolant sensor agrees with the model again ({sensor_K:.1f} K vs "
@@ -168,12 +161,6 @@ class SensorArbiter:
             why = (
                 f"coolant sensor {sensor_K:.1f} K colder than the energy balance allows "
                 f"(open-loop reference {reference_K:.1f} K, fuel burning)"
-            )
-        pinned = fuel_burning and heat_bias <= -p.bias_pinned * heat_bias_limit
-        if self._pinned.update(t_ns, pinned) and not why:
-            why = (
-                f"coolant sensor {sensor_K:.1f} K followed only with {-heat_bias:.0%} of the "
-                f"wall heat taken away (fuel burning)"
             )
         if not why and fuel_s >= p.warm_fuel_s and sensor_K < ambient_K - p.ambient_margin_K:
             why = f"coolant sensor {sensor_K:.1f} K below ambient {ambient_K:.1f} K, fuel burning"
@@ -212,7 +199,6 @@ class SensorArbiter:
     def reset(self) -> None:
         self.suspect, self.reason, self._jumped = False, "", False
         self._cold.reset()
-        self._pinned.reset()
         self._agree_since_ns = None
 
 
@@ -233,16 +219,23 @@ class StateChecks:
     params: ArbitrationParams
 
     def faults(
-        self, facts: StateFacts | None, fuel_burning: bool, fuel_s: float, ambient_K: float
+        self,
+        facts: StateFacts | None,
+        fuel_burning: bool,
+        fuel_s: float,
+        ambient_K: float,
+        burn_s: float = float("inf"),
     ) -> FaultFlag:
+        """``fuel_s``: fuel burnt since the start [s]; ``burn_s``: without a break until now."""
         p = self.params
         f = FaultFlag(0)
         if facts is None or not fuel_burning:
             return f
-        if facts.valve_bridge_K < facts.head_coolant_K - p.metal_margin_K:
-            f |= FaultFlag.VALVE_BRIDGE_BELOW_COOLANT
-        if facts.metal_lead_min_K < -p.metal_margin_K:
-            f |= FaultFlag.METAL_BELOW_COOLANT
+        if burn_s >= p.metal_settle_s:
+            if facts.valve_bridge_K < facts.head_coolant_K - p.metal_margin_K:
+                f |= FaultFlag.VALVE_BRIDGE_BELOW_COOLANT
+            if facts.metal_lead_min_K < -p.metal_margin_K:
+                f |= FaultFlag.METAL_BELOW_COOLANT
         if fuel_s >= p.warm_fuel_s and facts.temp_min_K < ambient_K - p.ambient_margin_K:
             f |= FaultFlag.NODE_BELOW_AMBIENT
         return f
@@ -255,12 +248,14 @@ def beyond_bounds(
     ambient_K: float | None,
     fuel_burning: bool,
     sigma_factor: float,
+    settled: bool = True,
 ) -> tuple[bool, bool, bool, bool]:
     """Per output (stagnant, valve bridge, engine-out model, oil), while fuel burns: more than
     ``sigma_factor`` sigma below the ambient (``ambient_K`` None: not warm enough yet for that
     bound), or, for the valve bridge, below the head coolant it heats at all: both come from
     the same state, and no uncertainty of the state makes heat flow from the coolant into the
-    metal that the gas heats. A NaN sigma counts as zero: no band is no excuse."""
+    metal that the gas heats (once ``settled``: fuel burnt long enough since a restart). A NaN
+    sigma counts as zero: no band is no excuse."""
     if not fuel_burning:
         return (False, False, False, False)
     sig = sigmas_K if sigmas_K is not None else (0.0, 0.0, 0.0, 0.0)
@@ -268,5 +263,5 @@ def beyond_bounds(
     for value, s in zip(values_K, sig, strict=True):
         band = sigma_factor * (s if s == s else 0.0)
         out.append(ambient_K is not None and value < ambient_K - band)
-    out[1] = out[1] or values_K[1] < head_coolant_K
+    out[1] = out[1] or (settled and values_K[1] < head_coolant_K)
     return (out[0], out[1], out[2], out[3])

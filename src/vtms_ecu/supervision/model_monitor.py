@@ -60,8 +60,6 @@ class ModelCheck:
     temp_engine_out_reference_K: float | None = None
     facts: StateFacts | None = None
     outputs_K: tuple[float, float, float, float] | None = None
-    heat_bias: float = 0.0  # the observer's relative wall-heat correction after the step
-    heat_bias_limit: float = float("inf")
 
     @classmethod
     def from_step(
@@ -77,8 +75,6 @@ class ModelCheck:
         temp_engine_out_reference_K: float | None = None,
         facts: StateFacts | None = None,
         outputs_K: tuple[float, float, float, float] | None = None,
-        heat_bias: float = 0.0,
-        heat_bias_limit: float = float("inf"),
     ) -> ModelCheck:
         """Build from the state's node temperatures and the step's energy figures."""
         temps = np.asarray(temps_K, dtype=np.float64)
@@ -98,8 +94,6 @@ class ModelCheck:
             temp_engine_out_reference_K=temp_engine_out_reference_K,
             facts=facts,
             outputs_K=outputs_K,
-            heat_bias=heat_bias,
-            heat_bias_limit=heat_bias_limit,
         )
 
 

@@ -199,6 +199,7 @@ class Supervisor:
     _arbiter: SensorArbiter = field(init=False)
     _state_checks: StateChecks = field(init=False)
     _fuel_s: float = field(init=False, default=0.0)  # fuel burnt since the engine started [s]
+    _burn_s: float = field(init=False, default=0.0)  # fuel burnt without a break until now [s]
     _fuel_prev_ns: int | None = field(init=False, default=None)
     #: A stored state exists to start from without a coolant measurement (set by the service).
     unmeasured_start: bool = field(init=False, default=False)
@@ -477,8 +478,6 @@ class Supervisor:
             fuel,
             self._fuel_s,
             ambient_K,
-            check.heat_bias,
-            check.heat_bias_limit,
         )
         arbitration = arb.reason if arb.raised or arb.cleared else ""
         to_reference = arb.raised and arb.to_reference
@@ -510,7 +509,9 @@ class Supervisor:
         if self._frozen.frozen(t_ns):
             faults |= FaultFlag.COOLANT_SENSOR_FAULT
             measured = None
-        faults |= self._state_checks.faults(check.facts, fuel, self._fuel_s, ambient_K)
+        faults |= self._state_checks.faults(
+            check.facts, fuel, self._fuel_s, ambient_K, self._burn_s
+        )
         beyond = (False, False, False, False)
         if check.outputs_K is not None and check.facts is not None:
             p = self.params.arbitration
@@ -522,6 +523,7 @@ class Supervisor:
                 ambient_K - p.ambient_margin_K if warm else None,
                 fuel,
                 p.sigma_factor,
+                self._burn_s >= p.metal_settle_s,
             )
             if any(beyond):
                 faults |= FaultFlag.OUTPUT_BEYOND_PHYSICS
@@ -551,10 +553,15 @@ class Supervisor:
 
     def _count_fuel(self, t_ns: int, inputs: Mapping[str, SiValue]) -> None:
         """Seconds of fuel burnt since the engine started (0 while it stands)."""
+        burning = _fuel_burning(inputs)
         if inputs.get("engine_running") is not True:
             self._fuel_s = 0.0
-        elif self._fuel_prev_ns is not None and _fuel_burning(inputs):
+        elif self._fuel_prev_ns is not None and burning:
             self._fuel_s += (t_ns - self._fuel_prev_ns) / _NS
+        if not burning:
+            self._burn_s = 0.0
+        elif self._fuel_prev_ns is not None:
+            self._burn_s += (t_ns - self._fuel_prev_ns) / _NS
         self._fuel_prev_ns = t_ns
 
     def _jump_active(self, t_ns: int) -> bool:
