@@ -39,6 +39,7 @@ nav:
       - The CAN contract: can-contract.md
       - Plausibility and fallback: supervision.md
       - The uncertainty of each output: sigma.md
+      - Arbitration between model and sensor: arbitration.md
       - Warm start and the state file: warm-start.md
       - Start-up, restarts and long runs: startup.md
       - Bad input, files and limits: bad-input.md
