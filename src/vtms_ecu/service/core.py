@@ -435,7 +435,11 @@ class ServiceCore:
                 state = reinitialise(state, final.reinit_K)
                 self._observer.reset(keep_heat_bias=True, std_K=self._node_std_K())
             self._update_sigma(state)
-            self._reference.seed(state, t_ns, self._observer.theta)
+            if final.reinit_from_scratch:
+                self._reference.seed(state, t_ns)
+            # A re-initialisation from the sensor keeps the reference: it sided with the
+            # sensor, and a shifted state (metal and thermostat moved with the coolant) is not
+            # a steady point to run the energy balance from.
         elif final.reinit_to_reference and self._reference.state() is not None:
             # The sensor pulled the corrected state (and the heat bias) before it was found
             # out: back to the energy balance without it, as uncertain as the state was.
