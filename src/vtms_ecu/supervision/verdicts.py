@@ -54,7 +54,10 @@ class TickVerdict:
     ``reinit_K`` (from :meth:`Supervisor.on_model`) asks to re-initialise the model state from
     that coolant temperature: every node at it if ``reinit_from_scratch`` (the state was
     invalid), else the state shifted onto it (divergence). ``valve_bridge_margin_K`` is added
-    to the published valve bridge (non-zero in FALLBACK: it errs hot).
+    to the published valve bridge (non-zero in FALLBACK: it errs hot). ``arbitration`` says
+    what the model-sensor arbitration decided at this tick ("" nothing new), for the log;
+    ``reinit_to_reference`` asks to put the state back on the open-loop reference (a sensor
+    that dragged the corrected model before it was found out).
     """
 
     t_ns: int
@@ -71,6 +74,8 @@ class TickVerdict:
     reinit_from_scratch: bool = False
     valve_bridge_margin_K: float = 0.0
     reason: str = ""
+    arbitration: str = ""
+    reinit_to_reference: bool = False
 
 
 @dataclass
