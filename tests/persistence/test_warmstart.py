@@ -7,8 +7,8 @@ import pytest
 
 from vtms_ecu.model.network import Inputs
 from vtms_ecu.model.observer import Observer
-from vtms_ecu.model.output_sigma import OutputSigma
 from vtms_ecu.model.params import ENGINE_OUTLET, VALVE_BRIDGE
+from vtms_ecu.model.uncertainty import OUTPUT_NODES
 from vtms_ecu.persistence.fileformat import Decoded, LoadStatus, decode, encode
 from vtms_ecu.persistence.warmstart import StartKind, StartParams, plan_start, recheck
 from vtms_ecu.supervision.sigma import OutputSigmas, SigmaRule
@@ -40,14 +40,15 @@ def _observer(model, plan):
 
 def _run(obs, state, inputs, seconds, dt_s=0.1):
     """Observe ``seconds`` with the sensor reading what the model predicts (the covariance
-    does not depend on the values); returns the state and whether every output converged."""
-    out = OutputSigma(UNCERTAINTY)
-    sigma = out.sigmas_K(obs, state.temps_K, 0.0)
+    does not depend on the values); returns the state and whether the start's uncertainty is
+    gone from every output (ServiceCore.converged: the filter's own 1-sigma of each output's
+    node within its limit)."""
     for _ in range(round(seconds / dt_s)):
         predicted, _ = obs.model.step(state, inputs, dt_s)
         state = obs.step(state, inputs, dt_s, float(predicted.temps_K[ENGINE_OUTLET])).state
-        sigma = out.sigmas_K(obs, state.temps_K, dt_s)
-    return state, SigmaRule.from_limits(UNCERTAINTY.limits_K).within(OutputSigmas(*sigma)).all
+    std = obs.std_K
+    own = OutputSigmas(*(float(std[n]) for n in OUTPUT_NODES))
+    return state, SigmaRule.from_limits(UNCERTAINTY.limits_K).within(own).all
 
 
 @pytest.mark.parametrize("soak_s", [1800.0, 7200.0, 43200.0])
