@@ -51,6 +51,7 @@ class Series:
     sigma: np.ndarray | None
     reference: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=dict)
     truth: np.ndarray | None = None  # at the tick times
+    qualifier: np.ndarray | None = None  # published qualifier per tick (None: not published)
 
 
 @dataclass
@@ -129,7 +130,7 @@ def evaluate_table(
         shares[output] = qualifier_shares(qual)
         if qual is None:  # an output without a qualifier is not a value before the model runs
             published = np.where(init, np.nan, published)
-        s = Series(output, tick_t, published, sigma)
+        s = Series(output, tick_t, published, sigma, qualifier=qual)
         for column in [c for c, o in refs.items() if o == output]:
             values = df[column].to_numpy(float)
             usable, col_flags = check_reference(column, values, ctx)

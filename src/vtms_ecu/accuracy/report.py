@@ -73,6 +73,35 @@ def table_lines(results: list[RouteResult]) -> list[str]:
     return lines
 
 
+def sigma_lines(results: list[RouteResult]) -> list[str]:
+    """The sigma's figures against the truth, a Markdown table (docs/sigma.md): within 2 sigma
+    and median 2-sigma band on the ticks with qualifier 0 or 1, Valid share, Valid ticks
+    beyond 3 sigma, RMSE (qualifiers 0-2)."""
+    lines = [
+        "| route | output | within 2 sigma, qualifier 0/1 | median 2-sigma band | Valid "
+        "| Valid beyond 3 sigma | RMSE |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        shares = r.summary["qualifier_share"]
+        for s in r.summary["scores"]:  # type: ignore[attr-defined]
+            if s["against"] != "truth":
+                continue
+            judged = s.get("qualifier_0_1") or {}
+            share = shares.get(s["output"])  # type: ignore[union-attr]
+            within = judged.get("within_2sigma")
+            beyond = s["valid_beyond_3sigma"]
+            lines.append(
+                f"| {r.name} | {s['output']} | "
+                f"{'n/a' if within is None else f'{100 * within:.1f} %'} | "
+                f"{_fmt(judged.get('median_band_K'), '.1f')} K | "
+                f"{_fmt(share['0'] if share else None, '', True)} | "
+                f"{'n/a' if beyond is None else f'{100 * beyond:.2f} %'} | "
+                f"{_fmt(s['phases']['all']['all']['rmse_K'], '.1f')} K |"
+            )
+    return lines
+
+
 def phase_lines(results: list[RouteResult]) -> list[str]:
     """RMSE / max |error| [K] per operating phase (qualifiers 0-2), one row per score."""
     phases = ("warm_up", "hot", "engine_off")

@@ -26,18 +26,21 @@ class Metrics:
     max_abs_K: float | None
     bias_K: float | None
     within_2sigma: float | None  # share of ticks with |error| <= 2 sigma
+    median_band_K: float | None = None  # median of 2 sigma over the ticks
 
     @classmethod
     def of(cls, err: FloatArray, sigma: FloatArray | None) -> Metrics:
         if err.size == 0:
             return cls(0, None, None, None, None)
         within = None if sigma is None else float(np.mean(np.abs(err) <= 2.0 * sigma))
+        band = None if sigma is None else float(np.median(2.0 * sigma))
         return cls(
             int(err.size),
             float(np.sqrt(np.mean(err**2))),
             float(np.max(np.abs(err))),
             float(np.mean(err)),
             within,
+            band,
         )
 
     def as_dict(self) -> dict[str, float | int | None]:
@@ -103,6 +106,10 @@ def score(
             sel = scored & mask & (True if q == "all" else qualifier == int(q))  # type: ignore[operator]
             row[q] = Metrics.of(err[sel], None if sigma is None else sigma[sel]).as_dict()
         by_phase[phase] = row
+    judged = None  # the ticks published Valid or Degraded (qualifier 0 or 1), all phases
+    if qualifier is not None:
+        sel = scored & (qualifier <= 1)
+        judged = Metrics.of(err[sel], None if sigma is None else sigma[sel]).as_dict()
     beyond = None
     if sigma is not None and qualifier is not None:
         valid = scored & (qualifier == 0)
@@ -110,6 +117,7 @@ def score(
     return {
         "scored_ticks": int(scored.sum()),
         "phases": by_phase,
+        "qualifier_0_1": judged,
         "valid_beyond_3sigma": beyond,
     }
 

@@ -34,6 +34,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         action="store_true",
         help="also print RMSE / max per phase (warm-up, hot, engine off)",
     )
+    p.add_argument(
+        "--sigma-table",
+        action="store_true",
+        help="also print the sigma's figures against the truth as a Markdown table "
+        "(within 2 sigma and median band on qualifier 0/1, Valid, Valid beyond 3 sigma, RMSE)",
+    )
+    p.add_argument(
+        "--fit-structure",
+        action="store_true",
+        help="instead of scoring: fit the vehicle file's [uncertainty.structure] terms on the "
+        "TABLEs (each with its truth file; docs/sigma.md) and print them as TOML",
+    )
     p.set_defaults(run=run, requires=("offline",))
 
 
@@ -57,7 +69,13 @@ def run(args: argparse.Namespace) -> int:
 
     from vtms_ecu.accuracy import evaluate_table
     from vtms_ecu.accuracy.evaluate import TRUTH_SUFFIX
-    from vtms_ecu.accuracy.report import phase_lines, plot_route, table_lines, write_json
+    from vtms_ecu.accuracy.report import (
+        phase_lines,
+        plot_route,
+        sigma_lines,
+        table_lines,
+        write_json,
+    )
     from vtms_ecu.config import load_config
     from vtms_ecu.service.core import ServiceCore
 
@@ -65,6 +83,8 @@ def run(args: argparse.Namespace) -> int:
     # a truth file is read beside its table, not scored as a table (DIR/*.csv names both)
     args.tables = [t for t in args.tables if not str(t).endswith(TRUTH_SUFFIX)]
     config = load_config(args.config, cli={"vehicle": args.vehicle})
+    if args.fit_structure:
+        return _fit_structure(args, config)
     results = []
     skipped = []
     for table in tqdm(args.tables, unit="table", disable=None, leave=False, file=sys.stderr):
@@ -85,6 +105,10 @@ def run(args: argparse.Namespace) -> int:
         print()
         print("RMSE / max |error| [K] (ticks) per phase, qualifiers 0-2:")
         for line in phase_lines(results):
+            print(line)
+    if args.sigma_table:
+        print()
+        for line in sigma_lines(results):
             print(line)
     sigma = any(any(r.summary["sigma_available"].values()) for r in results)  # type: ignore[attr-defined]
     print(
@@ -116,3 +140,51 @@ def run(args: argparse.Namespace) -> int:
             plot_route(r, out / f"{r.name}.png")
         print(f"accuracy.json and {len(results)} plot(s) in {out}")
     return 0
+
+
+def _fit_structure(args: argparse.Namespace, config: object) -> int:
+    import json
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from vtms_ecu.accuracy.structure import fit_structure, record_table, structure_toml
+    from vtms_ecu.canio.dbc import load_database
+    from vtms_ecu.inputmap import load_input_map
+    from vtms_ecu.vehicle import load_vehicle
+
+    vehicle = load_vehicle(config.vehicle)  # type: ignore[attr-defined]
+    db = load_database(config.dbc)  # type: ignore[attr-defined]
+    inputs = load_input_map(
+        config.inputs,  # type: ignore[attr-defined]
+        db,
+        vehicle_max_torque_Nm=vehicle.engine.max_torque_Nm,
+    )
+    records = [
+        record_table(t, db, vehicle, dt_s=config.dt_s, inputs=inputs)  # type: ignore[attr-defined]
+        for t in tqdm(args.tables, unit="table", disable=None, leave=False, file=sys.stderr)
+    ]
+    fits = fit_structure(records, dict(vehicle.uncertainty.limits_K))
+    for fit in fits:
+        print(f"{fit.output}: {fit.candidates} grid point(s) meet the criteria on every table")
+        for name, sc in fit.scores.items():
+            print(
+                f"  {name[:34]:34s} within 2 sigma {100 * sc.within_2sigma:5.1f} %  "
+                f"Valid {sc.valid:6d}  Valid beyond 3 sigma {100 * sc.valid_beyond_3sigma:.2f} %"
+                f"  median band {sc.median_band_K:.1f} K"
+            )
+    print()
+    for line in structure_toml(fits, vehicle.uncertainty):
+        print(line)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        for r in records:
+            r.save(out / f"{r.name}.sigma_parts.npz")
+        doc = {
+            "tables": list(args.tables),
+            "fits": [fit.as_dict() for fit in fits],
+        }
+        (out / "structure.json").write_text(json.dumps(doc, indent=2) + "\n")
+        print(f"structure.json and {len(records)} record(s) in {out}")
+    return 0 if all(f.terms is not None for f in fits) else 1
