@@ -114,3 +114,12 @@ def test_the_recorded_parts_recombine_to_the_published_sigma(replayed):
         qual = np.where((base == 0) & ~(sigma <= vehicle.uncertainty.limits_K[name]), 1, base)
         agree = np.mean(qual[both] == series[SIGNALS[i]].qualifier[both])
         assert agree > 0.995, name  # a sigma within 0.05 K of its limit may round either way
+
+
+def test_a_saved_record_fits_as_the_replayed_one(tmp_path):
+    record = _synthetic("route", 4)
+    record.save(tmp_path / "route.sigma_parts.npz")
+    loaded = RouteRecord.load(tmp_path / "route.sigma_parts.npz")
+    assert loaded.name == "route"
+    fits = [fit_output([r], VB, 10.0, GRID) for r in (record, loaded)]
+    assert fits[0] == fits[1]

@@ -41,6 +41,7 @@ from .evaluate import evaluate_table
 
 __all__ = [
     "DEFAULT_GRID",
+    "RECORD_SUFFIX",
     "SIGNALS",
     "Criteria",
     "Grid",
@@ -56,6 +57,8 @@ __all__ = [
 
 #: DBC signal of each output, model/uncertainty.OUTPUTS order.
 SIGNALS = ("StagnantCoolantTemp", "ValveBridgeTemp", "CoolantTempEngineOutModel", "OilTempModel")
+#: File suffix of a saved :class:`RouteRecord`.
+RECORD_SUFFIX = ".sigma_parts.npz"
 _VALID, _DEGRADED = int(Qualifier.VALID), int(Qualifier.DEGRADED)
 
 
@@ -206,8 +209,7 @@ def record_table(
     )
 
 
-def combine(record: RouteRecord, index: int, terms: Terms) -> FloatArray:
-    """The 1-sigma of output ``index`` on every tick of ``record`` with these terms."""
+def _variance(record: RouteRecord, index: int, terms: Terms) -> FloatArray:
     var = (
         record.variance_K2[:, index]
         + terms.std_K**2
@@ -217,7 +219,12 @@ def combine(record: RouteRecord, index: int, terms: Terms) -> FloatArray:
     )
     if SIGNALS[index] == "ValveBridgeTemp":
         var = var + record.margin_K**2
-    return np.sqrt(var)
+    return var
+
+
+def combine(record: RouteRecord, index: int, terms: Terms) -> FloatArray:
+    """The 1-sigma of output ``index`` on every tick of ``record`` with these terms."""
+    return np.sqrt(_variance(record, index, terms))
 
 
 @dataclass(frozen=True)
@@ -236,20 +243,31 @@ class RouteScore:
         )
 
 
+def _scored(record: RouteRecord, index: int) -> RouteRecord:
+    """The ticks of one output the criteria judge: a finite error, qualifier 0 or 1."""
+    keep = np.isfinite(record.error_K[:, index]) & (record.base_qualifier[:, index] <= _DEGRADED)
+    return RouteRecord(
+        record.name,
+        *(getattr(record, f.name)[keep] for f in _FIELDS[1:]),  # type: ignore[arg-type]
+    )
+
+
 def score_route(record: RouteRecord, index: int, terms: Terms, limit_K: float) -> RouteScore:
-    """Qualifiers and coverage of output ``index`` as the service would publish them."""
-    sigma = combine(record, index, terms)
-    base = record.base_qualifier[:, index]
-    err = record.error_K[:, index]
-    qual = np.where((base == _VALID) & ~(sigma <= limit_K), _DEGRADED, base)
-    scored = np.isfinite(err)
-    judged = scored & (qual <= _DEGRADED)
-    valid = scored & (qual == _VALID)
-    abs_err = np.abs(err)
-    within = float(np.mean(abs_err[judged] <= 2.0 * sigma[judged])) if judged.any() else math.nan
-    beyond = float(np.mean(abs_err[valid] > 3.0 * sigma[valid])) if valid.any() else 0.0
-    band = float(np.median(2.0 * sigma[judged])) if judged.any() else math.nan
-    return RouteScore(within, beyond, int(valid.sum()), band)
+    """Qualifiers and coverage of output ``index`` as the service would publish them: the
+    mode's qualifier, Degraded where a Valid one's sigma is above ``limit_K``."""
+    return _score(_scored(record, index), index, terms, limit_K)
+
+
+def _score(scored: RouteRecord, index: int, terms: Terms, limit_K: float) -> RouteScore:
+    var = _variance(scored, index, terms)  # squares throughout: no root per tick
+    err2 = scored.error_K[:, index] ** 2
+    valid = (scored.base_qualifier[:, index] == _VALID) & (var <= limit_K * limit_K)
+    n, n_valid = len(var), int(valid.sum())
+    if n == 0:
+        return RouteScore(math.nan, 0.0, 0, math.nan)
+    within = float(np.count_nonzero(err2 <= 4.0 * var)) / n
+    beyond = float(np.count_nonzero(err2[valid] > 9.0 * var[valid])) / n_valid if n_valid else 0.0
+    return RouteScore(within, beyond, n_valid, 2.0 * math.sqrt(float(np.median(var))))
 
 
 @dataclass(frozen=True)
@@ -283,8 +301,9 @@ def fit_output(
     best: tuple[int, float] | None = None
     chosen: tuple[Terms, dict[str, RouteScore]] | None = None
     candidates = 0
+    scored = [_scored(r, index) for r in records]
     for terms in grid.points():
-        scores = {r.name: score_route(r, index, terms, limit_K) for r in records}
+        scores = {r.name: _score(r, index, terms, limit_K) for r in scored}
         if not all(s.meets(criteria) for s in scores.values()):
             continue
         candidates += 1

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from vtms_ecu.config import ServiceConfig
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -44,7 +48,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "--fit-structure",
         action="store_true",
         help="instead of scoring: fit the vehicle file's [uncertainty.structure] terms on the "
-        "TABLEs (each with its truth file; docs/sigma.md) and print them as TOML",
+        "TABLEs (each with its truth file; docs/sigma.md) and print them as TOML; with --out "
+        "each table's recorded sigma parts are written as NAME.sigma_parts.npz, which later "
+        "fits take as a TABLE without replaying it",
     )
     p.set_defaults(run=run, requires=("offline",))
 
@@ -110,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
         print()
         for line in sigma_lines(results):
             print(line)
-    sigma = any(any(r.summary["sigma_available"].values()) for r in results)  # type: ignore[attr-defined]
+    sigma = any(any(r.summary["sigma_available"].values()) for r in results)
     print(
         "vs ref: against the table's reference channels (what a bench measures); vs truth: "
         "against the plant's true temperatures. Ticks with qualifier 0-2, all phases; in2s "
@@ -142,28 +148,41 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _fit_structure(args: argparse.Namespace, config: object) -> int:
+def _fit_structure(args: argparse.Namespace, config: ServiceConfig) -> int:
     import json
     from pathlib import Path
 
     from tqdm import tqdm
 
-    from vtms_ecu.accuracy.structure import fit_structure, record_table, structure_toml
+    from vtms_ecu.accuracy.structure import (
+        RECORD_SUFFIX,
+        RouteRecord,
+        fit_structure,
+        record_table,
+        structure_toml,
+    )
     from vtms_ecu.canio.dbc import load_database
     from vtms_ecu.inputmap import load_input_map
     from vtms_ecu.vehicle import load_vehicle
 
-    vehicle = load_vehicle(config.vehicle)  # type: ignore[attr-defined]
-    db = load_database(config.dbc)  # type: ignore[attr-defined]
+    vehicle = load_vehicle(config.vehicle)
+    db = load_database(config.dbc)
     inputs = load_input_map(
-        config.inputs,  # type: ignore[attr-defined]
+        config.inputs,
         db,
         vehicle_max_torque_Nm=vehicle.engine.max_torque_Nm,
     )
     records = [
-        record_table(t, db, vehicle, dt_s=config.dt_s, inputs=inputs)  # type: ignore[attr-defined]
+        RouteRecord.load(Path(t))
+        if str(t).endswith(RECORD_SUFFIX)
+        else record_table(t, db, vehicle, dt_s=config.dt_s, inputs=inputs)
         for t in tqdm(args.tables, unit="table", disable=None, leave=False, file=sys.stderr)
     ]
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        for r in records:
+            r.save(out / f"{r.name}{RECORD_SUFFIX}")
     fits = fit_structure(records, dict(vehicle.uncertainty.limits_K))
     for fit in fits:
         print(f"{fit.output}: {fit.candidates} grid point(s) meet the criteria on every table")
@@ -177,10 +196,6 @@ def _fit_structure(args: argparse.Namespace, config: object) -> int:
     for line in structure_toml(fits, vehicle.uncertainty):
         print(line)
     if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        for r in records:
-            r.save(out / f"{r.name}.sigma_parts.npz")
         doc = {
             "tables": list(args.tables),
             "fits": [fit.as_dict() for fit in fits],
