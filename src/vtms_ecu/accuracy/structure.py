@@ -342,12 +342,12 @@ def structure_toml(fits: Sequence[OutputFit], uncertainty: Uncertainty) -> list[
             lines += ["# no grid point meets the criteria on every table", ""]
             continue
         t = fit.terms
-        lines.append(f"std_K = {t.std_K:g}")
-        lines.append(f"lead_fraction = {t.lead_fraction:g}")
+        lines.append(f"std_K = {t.std_K!r}")
+        lines.append(f"lead_fraction = {t.lead_fraction!r}")
         if old.lead_output != fit.output:
             lines.append(f'lead_of = "{old.lead_output}"')
         if t.lag_s:
-            lines.append(f"lag_s = {t.lag_s:g}")
-        lines.append(f"innovation_fraction = {t.innovation_fraction:g}")
+            lines.append(f"lag_s = {t.lag_s!r}")
+        lines.append(f"innovation_fraction = {t.innovation_fraction!r}")
         lines += [f'source = "{old.source}"', ""]
     return lines
