@@ -47,11 +47,13 @@ __all__ = [
     "Grid",
     "OutputFit",
     "RouteRecord",
+    "RouteScore",
     "Terms",
     "combine",
     "fit_output",
     "fit_structure",
     "record_table",
+    "score_route",
     "structure_toml",
 ]
 
