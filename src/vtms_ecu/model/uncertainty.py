@@ -135,10 +135,10 @@ _DEFAULT_STRUCTURE_SOURCE = (
 #: (std_K, lead_fraction, lead_of, lag_s, innovation_fraction) of each output for a file that
 #: states none: those measured for the reference vehicle with DEFAULT_PRIORS (docs/sigma.md).
 DEFAULT_STRUCTURE: Mapping[str, tuple[float, float, str, float, float]] = {
-    "stagnant_coolant": (2.0, 0.03, "valve_bridge", 0.0, 0.0),
+    "stagnant_coolant": (0.0, 0.03, "valve_bridge", 0.0, 5.0),
     "valve_bridge": (0.0, 0.0, "valve_bridge", 0.0, 0.0),
-    "coolant_engine_out_model": (0.0, 0.0, "valve_bridge", 0.0, 4.0),
-    "oil": (2.5, 0.1, "oil", 5.0, 2.0),
+    "coolant_engine_out_model": (1.0, 0.0, "valve_bridge", 0.0, 1.0),
+    "oil": (2.0, 0.0, "oil", 10.0, 2.0),
 }
 
 
