@@ -10,8 +10,10 @@ the mode before the sigma rule. A grid of terms then only re-combines these arra
     sigma^2 = var + margin^2 + std_K^2 + (lead_fraction * lead)^2 + (lag_s * rate)^2
             + innovation_fraction^2 * ms_innovation
 
-and the qualifier is the mode's, Degraded where a Valid one's sigma exceeds its limit (the
-sigma feeds nothing else). Per output the fit keeps the grid point with the most Valid ticks
+and the qualifier is the mode's, Degraded where a Valid one's sigma exceeds its limit. The
+sigma's one other use, the 3-sigma physical bound (supervision/arbitration.py), stays as it
+was with the file's terms when recorded: re-measure the result with ``vtms-ecu accuracy``,
+which runs it. Per output the fit keeps the grid point with the most Valid ticks
 for which every table meets the :class:`Criteria`; ties go to the narrower median band.
 """
 
