@@ -48,11 +48,11 @@ def db():
 
 @pytest.fixture(scope="module")
 def vehicle() -> Vehicle:
-    """Sigma limits ~25 % above the uncalibrated file's own sigma at this highway point (3.5,
-    37, 4.8 K; the idea of tests/service/test_start_orders.py): the healthy service reaches
+    """Sigma limits ~25 % above the uncalibrated file's own sigma at this highway point (2.9,
+    53, 4.8 K; the idea of tests/service/test_start_orders.py): the healthy service reaches
     Valid, so that a wrong Valid could be seen at all."""
     v = load_vehicle()
-    limits = {"stagnant_coolant": 4.5, "valve_bridge": 46.0, "coolant_engine_out_model": 6.0}
+    limits = {"stagnant_coolant": 3.6, "valve_bridge": 66.0, "coolant_engine_out_model": 6.0}
     u = dataclasses.replace(v.uncertainty, limits_K={**v.uncertainty.limits_K, **limits})
     return dataclasses.replace(v, uncertainty=u)
 

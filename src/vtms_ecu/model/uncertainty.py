@@ -137,7 +137,7 @@ _DEFAULT_STRUCTURE_SOURCE = (
 DEFAULT_STRUCTURE: Mapping[str, tuple[float, float, str, float, float]] = {
     "stagnant_coolant": (0.0, 0.03, "valve_bridge", 0.0, 5.0),
     "valve_bridge": (0.0, 0.0, "valve_bridge", 0.0, 0.0),
-    "coolant_engine_out_model": (1.0, 0.0, "valve_bridge", 0.0, 1.0),
+    "coolant_engine_out_model": (0.0, 0.05, "valve_bridge", 0.0, 3.0),
     "oil": (2.0, 0.0, "oil", 10.0, 2.0),
 }
 
