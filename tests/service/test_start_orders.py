@@ -42,14 +42,14 @@ def vehicle() -> Vehicle:
     """The reference vehicle with sigma limits an application of a calibrated model might set.
 
     What is measured here is the start: how fast the uncertainty a start leaves goes. At this
-    point the uncalibrated model's own sigma is ~2.8 K (stagnant), ~22 K (valve bridge) and
-    ~3.3 K (coolant model) for good (docs/sigma.md), above the file's limits (2.5, 10, 1.5 K),
+    point the uncalibrated model's own sigma is ~1.7 K (stagnant), ~35 K (valve bridge) and
+    ~2.8 K (coolant model) for good (docs/sigma.md), above the file's limits (2.5, 10, 1.5 K),
     so with those nothing would ever be Valid here (the honest answer, see
     test_with_the_files_own_limits_the_uncalibrated_metal_stays_degraded). The limits below
     are ~25 % above that floor.
     """
     v = load_vehicle()
-    limits = {"stagnant_coolant": 3.5, "valve_bridge": 27.0, "coolant_engine_out_model": 4.0}
+    limits = {"stagnant_coolant": 2.2, "valve_bridge": 44.0, "coolant_engine_out_model": 3.5}
     u = dataclasses.replace(v.uncertainty, limits_K={**v.uncertainty.limits_K, **limits})
     return dataclasses.replace(v, uncertainty=u)
 
@@ -236,7 +236,7 @@ def test_a_restart_while_driving_resumes_from_the_file(db, vehicle, rigs, tmp_pa
 
 
 def test_with_the_files_own_limits_the_uncalibrated_metal_stays_degraded(db, rigs) -> None:
-    # The packaged file's limits at 2000 rpm, 8 bar: its valve bridge's sigma (~22 K) is above
+    # The packaged file's limits at 2000 rpm, 8 bar: its valve bridge's sigma (~35 K) is above
     # its 10 K limit however long the start is past: Degraded, with the sigma on the bus.
     rig = StartRig(db, load_vehicle())
     rigs.append(rig)
