@@ -66,7 +66,7 @@ def _vehicle_file(path: Path) -> Path:
     limits = "[uncertainty.limits_K]\n"
     head, _, tail = text.partition(limits)
     _old, _, rest = tail.partition("\n\n")
-    new = "stagnant_coolant = 3.5\nvalve_bridge = 27.0\ncoolant_engine_out_model = 4.0\noil = 4.0"
+    new = "stagnant_coolant = 2.2\nvalve_bridge = 44.0\ncoolant_engine_out_model = 3.5\noil = 4.0"
     path.write_text(head + limits + new + "\n\n" + rest, encoding="utf-8")
     return path
 
