@@ -18,6 +18,7 @@ from vtms_ecu.calibration.consistency import consistency
 from vtms_ecu.calibration.data import CHANNELS, Recording, read_recording, split_at_gaps
 from vtms_ecu.calibration.loop import run_loop
 from vtms_ecu.calibration.residuals import analyse
+from vtms_ecu.calibration.structure import structure_evidence, structure_table
 from vtms_ecu.calibration.vehicle_file import read_mapping, solid_cp, write_vehicle
 from vtms_ecu.errors import DataError
 from vtms_ecu.vehicle import load_vehicle
@@ -51,7 +52,11 @@ def calibrate_recordings(
     channel_map: Mapping[str, str] | None = None,
     sensor_lag_s: Mapping[str, float] | None = None,
     sensor_noise_K: Mapping[str, float] | None = None,
+    structure_from_validation: bool = True,
 ) -> dict[str, Any]:
+    """Calibrate on `cal`, validate on `val`; with `structure_from_validation` the validation
+    recordings (held out from the fit) set the calibrated file's structure error, else it keeps
+    the source file's (the held-out tail of a calibration recording is no independent route)."""
     vehicle = load_vehicle(vehicle_path)
     if vehicle.effects:
         raise DataError(f"{vehicle_path}: already carries effects; start from the base file")
@@ -128,6 +133,18 @@ def calibrate_recordings(
     )
     for f in found:
         header += f"\nSuspect: {f.parameter} = {f.value:.4g}: {f.meaning}."
+    source_u = data.get("uncertainty", {})
+    if "coolant_heat" in source_u:
+        table["coolant_heat"] = dict(source_u["coolant_heat"])
+    table["structure"], _ = structure_table(source_u.get("structure"), setup.uncertainty, [], [])
+    write_vehicle(vfile, data, lr.final.values, lr.final.effects, header, table)
+    posterior = load_vehicle(vfile).uncertainty  # fail here, not in simulate or the daemon
+    evidence = (
+        structure_evidence(setup, lr.final, val, posterior) if structure_from_validation else []
+    )
+    table["structure"], whence = structure_table(
+        source_u.get("structure"), setup.uncertainty, evidence, [r.name for r in val]
+    )
     write_vehicle(vfile, data, lr.final.values, lr.final.effects, header, table)
     load_vehicle(vfile)  # what simulate and the daemon will read: fail here, not there
     # Each recording once (the same file may calibrate and validate); only where the
@@ -155,6 +172,11 @@ def calibrate_recordings(
     )
     rep["fuel_anchor"] = fuel_ratio
     rep["posterior_uncertainty"] = table
+    rep["structure"] = {
+        "evidence": [e.as_dict() for e in evidence],
+        "whence": whence,
+        "validation_independent": structure_from_validation,
+    }
     base_preds = preds["baseline"]["calibration"] + preds["baseline"]["validation"]
     cap = cp.apply(setup.base, lr.baseline.values, setup.solid_cp).capacity_J_per_K
     _, series = analyse(base_preds, chans[0], cap)
@@ -206,5 +228,5 @@ def calibrate_files(
         cal, val = hold_out(cal, holdout)
     return calibrate_recordings(
         cal, val, vehicle_path, out_dir, channels, dt_s, effects, rounds, quick, progress,
-        channel_map, sensor_lag_s, sensor_noise_K,
+        channel_map, sensor_lag_s, sensor_noise_K, structure_from_validation=bool(validate),
     )  # fmt: skip

@@ -166,6 +166,33 @@ def _num(x: Any, fmt: str = ".3f") -> str:
     return "-" if x is None or (isinstance(x, float) and not np.isfinite(x)) else format(x, fmt)
 
 
+def _structure_lines(st: dict[str, Any] | None, table: dict[str, Any]) -> list[str]:
+    """The calibrated file's structure error per output and where each came from."""
+    if not st:
+        return []
+    lines = ["", "## Structure error", ""]
+    if st["validation_independent"]:
+        lines.append("The posterior says how well the calibration data pin the parameters, not "
+                     "how well the model's structure carries beyond them: each output with a "
+                     "reference channel in the validation recordings gets its structure error "
+                     "from the residual of that channel's lead over the engine-out coolant "
+                     "there (95 % upper bounds, the parameters' own part taken out); the rest "
+                     "keep the source file's terms.")  # fmt: skip
+    else:
+        lines.append("No validation recordings given (`--validate`): the held-out tail of a "
+                     "calibration recording is no independent evidence, so every output keeps "
+                     "the source file's structure terms (conservative).")  # fmt: skip
+    lines += ["", "| output | std_K | lead_fraction | from | evidence |", "|---|---|---|---|---|"]
+    ev = {e["output"]: e for e in st["evidence"]}
+    for out, row in table.get("structure", {}).items():
+        e = ev.get(out)
+        note = (f"{e['channel']}: rms {e['rms_K']:.2f} K, parameters {e['posterior_K']:.2f} K, "
+                f"{e['independent']:.0f} independent samples" if e else "-")  # fmt: skip
+        lines.append(f"| {out} | {row['std_K']:.3g} | {row['lead_fraction']:.3g} | "
+                     f"{st['whence'].get(out, '-')} | {note} |")  # fmt: skip
+    return lines
+
+
 def write_markdown(path: Path, rep: dict[str, Any]) -> None:
     lines = ["# Calibration report", ""]
     lines += [f"- calibration data: {', '.join(rep['datasets']['calibration'])}",
@@ -290,6 +317,7 @@ def _anchor_lines(rep: dict[str, Any]) -> list[str]:
     if rep.get("fuel_anchor") is not None:
         lines.append(f"\nThe logged fuel flow gives {rep['fuel_anchor']:.3f} of the maps' fuel "
                      "energy: the heat input's prior is centred there.")  # fmt: skip
+    lines += _structure_lines(rep.get("structure"), rep.get("posterior_uncertainty", {}))
     lines += ["", "## Suspect parameters", ""]
     found = rep.get("findings", [])
     if not found:
