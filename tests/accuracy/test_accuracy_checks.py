@@ -99,3 +99,8 @@ def test_scores_by_phase_qualifier_and_sigma():
     no_sigma = score(err, None, qual, m)
     assert no_sigma["valid_beyond_3sigma"] is None
     assert no_sigma["phases"]["all"]["all"]["within_2sigma"] is None
+    assert no_sigma["phases"]["all"]["all"]["band_2sigma_median_K"] is None
+    # The band's use: the median published 2 sigma over the scored ticks of a row.
+    wide = score(err, np.where(t < 30, 1.0, 4.0), qual, m)
+    assert wide["phases"]["all"]["all"]["band_2sigma_median_K"] == 8.0  # 70 of 95 at 4 K
+    assert wide["phases"]["warm_up"]["all"]["band_2sigma_median_K"] == 2.0  # 25 of 35 at 1 K

@@ -48,7 +48,7 @@ def table_lines(results: list[RouteResult]) -> list[str]:
     """One row per route, output and what it is scored against (qualifiers 0-2, all phases)."""
     head = (
         f"{'route':30s} {'output':15s} {'vs':5s} {'ticks':>6s} {'RMSE':>6s} {'max':>6s} "
-        f"{'bias':>6s} {'in2s':>5s} {'Valid':>5s} {'V>3s':>5s}"
+        f"{'bias':>6s} {'in2s':>5s} {'2s':>5s} {'Valid':>5s} {'V>3s':>5s}"
     )
     lines = [head, "-" * len(head)]
     for r in results:
@@ -61,6 +61,7 @@ def table_lines(results: list[RouteResult]) -> list[str]:
                 f"{'ref' if s['against'] == 'reference' else 'truth':5s} {m['n']:6d} "
                 f"{_fmt(m['rmse_K'], '6.2f'):>6s} {_fmt(m['max_abs_K'], '6.1f'):>6s} "
                 f"{_fmt(m['bias_K'], '+6.2f'):>6s} {_fmt(m['within_2sigma'], '', True):>5s} "
+                f"{_fmt(m.get('band_2sigma_median_K'), '5.1f'):>5s} "
                 f"{_fmt(share['0'] if share else None, '', True):>5s} "
                 f"{_fmt(s['valid_beyond_3sigma'], '', True):>5s}"
             )

@@ -26,18 +26,21 @@ class Metrics:
     max_abs_K: float | None
     bias_K: float | None
     within_2sigma: float | None  # share of ticks with |error| <= 2 sigma
+    band_2sigma_median_K: float | None = None  # median of the published 2 sigma: its use
 
     @classmethod
     def of(cls, err: FloatArray, sigma: FloatArray | None) -> Metrics:
         if err.size == 0:
             return cls(0, None, None, None, None)
         within = None if sigma is None else float(np.mean(np.abs(err) <= 2.0 * sigma))
+        band = None if sigma is None else float(np.median(2.0 * sigma))
         return cls(
             int(err.size),
             float(np.sqrt(np.mean(err**2))),
             float(np.max(np.abs(err))),
             float(np.mean(err)),
             within,
+            band,
         )
 
     def as_dict(self) -> dict[str, float | int | None]:

@@ -89,8 +89,8 @@ def run(args: argparse.Namespace) -> int:
     sigma = any(any(r.summary["sigma_available"].values()) for r in results)  # type: ignore[attr-defined]
     print(
         "vs ref: against the table's reference channels (what a bench measures); vs truth: "
-        "against the plant's true temperatures. Ticks with qualifier 0-2, all phases; in2s "
-        "and V>3s need the published sigma"
+        "against the plant's true temperatures. Ticks with qualifier 0-2, all phases; in2s, "
+        "2s (the median 2-sigma band, K) and V>3s need the published sigma"
         + ("" if sigma else " (not published by this service: n/a)")
         + "."
     )
