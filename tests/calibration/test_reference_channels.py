@@ -120,21 +120,30 @@ def test_reference_stage_recovers_the_head_from_a_bench_map(vehicle):
     # The stage fits the leads over the coolant, each at its thermocouple's noise (the fit
     # leaves no more: the data are the model's).
     lead = r.weights[ft.lead_key(VB)]
-    assert lead["sigma_K"] < 0.3 and lead["noise_K"] == pytest.approx(np.hypot(0.2, 0.05))
+    assert lead["sigma_K"] < 0.3
+    # The report's figure: rounded to 4 digits by ChannelWeight.as_dict.
+    assert lead["noise_K"] == pytest.approx(np.hypot(0.2, 0.05), abs=5e-5)
 
 
 def test_a_prior_holds_a_parameter_the_data_cannot_see(vehicle):
-    """Coolant alone at one operating point says nothing of the valve bridges' split."""
-    setup = dataclasses.replace(_reference_setup(vehicle), channels=(CH,))
-    trace = _bench_trace()
-    rec = _model_data(setup, {**HEAD, "split_valve_bridge": 2.5}, trace, 2)
-    rec = Recording(rec.name, rec.trace, {CH: rec.measured_K[CH]})
-    r = ft.fit(setup, [rec], "all", ["split_valve_bridge", "htc_valve_bridge"], cp.defaults(),
-               max_nfev=10)  # fmt: skip
-    # Held at the file's value: the data neither move it nor narrow it.
-    assert r.values["split_valve_bridge"] == pytest.approx(1.0, abs=0.03)
-    prior = vehicle.uncertainty.std("split_valve_bridge")
-    assert r.posterior["split_valve_bridge"] == pytest.approx(prior, rel=0.05)
+    """At the split law's reference speed (2000 rpm) the speed exponent changes nothing: the
+    prior holds it at the file's value, while the load exponent is found from the loads."""
+    setup = _reference_setup(vehicle)
+    n = 3 * 300
+    t = np.arange(float(n))
+    bar = np.repeat([2.0, 8.0, 14.0], 300)
+    trace = Trace(t, np.full(n, 2000.0 * np.pi / 30), bar * 1e5, np.full(n, 50.0 / 3.6),
+                  np.ones(n, dtype=bool), np.full(n, 298.15))  # fmt: skip
+    rec = _model_data(setup, {"split_speed_exponent": 0.6, "split_load_exponent": 0.3}, trace, 2)
+    names = ["split_speed_exponent", "split_load_exponent"]
+    r = ft.fit(setup, [rec], "reference", names, cp.defaults(), max_nfev=10)
+    # Held at the file's 0: the data neither move it nor narrow it.
+    assert r.values["split_speed_exponent"] == pytest.approx(0.0, abs=1e-6)
+    prior = vehicle.uncertainty.std("split_speed_exponent")
+    assert r.posterior["split_speed_exponent"] == pytest.approx(prior, rel=0.01)
+    # 0.05: 0.2 K of thermocouple noise on the lead at three steady points.
+    assert r.values["split_load_exponent"] == pytest.approx(0.3, abs=0.05)
+    assert r.posterior["split_load_exponent"] < 0.5 * prior
 
 
 def test_a_parameter_pushed_to_its_bound_is_a_suspect(vehicle):
