@@ -26,7 +26,7 @@ class Metrics:
     max_abs_K: float | None
     bias_K: float | None
     within_2sigma: float | None  # share of ticks with |error| <= 2 sigma
-    median_band_K: float | None = None  # median of 2 sigma over the ticks
+    median_band_K: float | None = None  # median of the published 2 sigma over the ticks
 
     @classmethod
     def of(cls, err: FloatArray, sigma: FloatArray | None) -> Metrics:
