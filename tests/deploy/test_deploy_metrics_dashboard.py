@@ -92,7 +92,12 @@ def test_temperatures_inputs_and_observer_of_a_running_service(request) -> None:
     assert abs(got["vtms_observer_innovation_kelvin"]) < 2.0
     assert -0.5 <= got["vtms_observer_heat_bias_ratio"] <= 0.5  # the observer's own limit
     assert got["vtms_observer_updates_total"] > 0
-    assert not any(k.startswith("vtms_temperature_sigma_kelvin{") for k in got)  # no sigma yet
+    # Each temperature's sigma, as VirtualTempSigma publishes it (0.1 K per bit; the scrape
+    # is a second before the status).
+    sigmas = dict(zip(TEMPS, status.sigmas_K, strict=True))
+    for name in TEMPS:
+        value = got[f'vtms_temperature_sigma_kelvin{{signal="{name}"}}']
+        assert 0.0 < value == pytest.approx(sigmas[name], abs=0.5), name
     rejected = {k: v for k, v in got.items() if k.startswith("vtms_frames_rejected_total{")}
     assert 'vtms_frames_rejected_total{cause="wrong_crc",message="EngineData"}' in rejected
     assert set(rejected.values()) == {0.0}  # every cause listed, none seen

@@ -24,9 +24,12 @@ def recordings(tmp_path_factory: pytest.TempPathFactory, vehicle) -> list[Path]:
     return write_fleet(folder, vehicle, count=4, duration_s=600.0, seed=7)
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def client():
-    """Two worker threads in this process: fast to start, the same scheduler and protocol."""
+    """Two worker threads in this process: fast to start, the same scheduler and protocol.
+
+    One per module, closed after it: an idle cluster draws from the global ``random`` (10
+    times in 5 s), which later tests' hypothesis strategies see as their own use of it."""
     from vtms_ecu.fleet.runner import fleet_client
 
     with fleet_client(n_workers=2, processes=False) as c:
