@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, BinaryIO
 
 import numpy as np
 
-from .frames import Frame
+from .frames import Frame, skipped_message
 
 if TYPE_CHECKING:
     from .logformats import ReadStats
@@ -214,13 +214,7 @@ class _PythonCan:
             origin = reader.start_timestamp
             for msg in reader:
                 n += 1
-                if msg.is_error_frame:
-                    stats.skipped["error frame"] += 1
-                    continue
-                if msg.is_remote_frame:
-                    stats.skipped["remote frame"] += 1
-                    continue
-                if ids is not None and msg.arbitration_id not in ids:
+                if skipped_message(msg, ids, stats.skipped):
                     continue
                 offset_s = msg.timestamp - origin
                 if not (math.isfinite(offset_s) and 0 <= offset_s < _MAX_OFFSET_S):

@@ -15,7 +15,9 @@ a missing pump duty is sent as ``MechanicalPump``, a missing fan duty as 0 %.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple
+from collections import Counter
+from collections.abc import Collection
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -25,7 +27,7 @@ if TYPE_CHECKING:  # reading logs imports neither pandas nor cantools: only synt
     import pandas as pd
     from cantools.database import Database
 
-__all__ = ["Frame", "table_frames"]
+__all__ = ["Frame", "skipped_message", "table_frames"]
 
 NS_PER_S = 1_000_000_000
 
@@ -56,6 +58,18 @@ _SOURCES: dict[str, tuple[str, float | str | None]] = {
     "FanDuty": ("fan_duty_pct", 0.0),
 }
 _HELD = frozenset({"EngineRunning"})
+
+
+def skipped_message(msg: Any, ids: Collection[int] | None, skipped: Counter[str]) -> bool:
+    """True if a python-can message read from a log is not a wanted data frame: error and
+    remote frames are counted in ``skipped`` by cause, frames of other IDs are not."""
+    if msg.is_error_frame:
+        skipped["error frame"] += 1
+        return True
+    if msg.is_remote_frame:
+        skipped["remote frame"] += 1
+        return True
+    return ids is not None and msg.arbitration_id not in ids
 
 
 def _sample(table: pd.DataFrame, column: str, t_s: np.ndarray, held: bool) -> np.ndarray:

@@ -45,7 +45,7 @@ from vtms_ecu.safeio import file_kind, open_log, open_text_log
 
 from . import blf
 from .candump import MAX_T_NS, read_candump
-from .frames import Frame
+from .frames import Frame, skipped_message
 
 __all__ = [
     "GAP_LIMIT_S",
@@ -240,13 +240,7 @@ def _python_can_reader(
             with reader:
                 for msg in reader:
                     n += 1
-                    if msg.is_error_frame:
-                        stats.skipped["error frame"] += 1
-                        continue
-                    if msg.is_remote_frame:
-                        stats.skipped["remote frame"] += 1
-                        continue
-                    if wanted is not None and msg.arbitration_id not in wanted:
+                    if skipped_message(msg, wanted, stats.skipped):
                         continue
                     t_s = msg.timestamp
                     if not (math.isfinite(t_s) and 0 <= t_s <= _MAX_T_S):
